@@ -1,0 +1,167 @@
+"""Frozen configuration dataclasses for the agent (networks, losses, PPO, training loop).
+
+All configs are immutable and hashable, so they can be closed over by jitted functions and
+used as static arguments. Paper values (learning_to_hop_paper.tex) are marked "paper";
+everything else follows the rsl_rl / legged_gym PPO defaults unless stated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes, activations and initialisation of the four networks.
+
+    Attributes:
+      encoder_hidden: hidden sizes of the encoder φ's shared trunk over the flattened
+        (H * obs_size) history.
+      latent_dim: size of the β-VAE latent μ_t (and of its log-variance head).
+      decoder_hidden: hidden sizes of the decoder (latent -> o_{t+1}).
+      actor_hidden: hidden sizes of the policy MLP π(a | μ_t, v̂_t, o_t).
+      critic_hidden: hidden sizes of the value MLP on the privileged state.
+      activation: name of a jax.nn activation ('elu', 'tanh', 'relu', 'silu', ...).
+      init_log_std: initial value of the actor's state-independent log standard deviation
+        (in the units of the raw action; the env applies offset/scale/clipping).
+      hidden_init_scale: orthogonal init gain of hidden layers.
+      actor_out_init_scale: orthogonal init gain of the actor mean layer (small, so the
+        initial policy mean is ~0 = the env's nominal pose).
+      critic_out_init_scale: orthogonal init gain of the value layer.
+      head_init_scale: orthogonal init gain of the encoder heads and decoder output.
+    """
+
+    encoder_hidden: Tuple[int, ...] = (256, 128)
+    latent_dim: int = 16
+    decoder_hidden: Tuple[int, ...] = (128, 256)
+    actor_hidden: Tuple[int, ...] = (512, 256, 128)
+    critic_hidden: Tuple[int, ...] = (512, 256, 128)
+    activation: str = "elu"
+    init_log_std: float = 0.0
+    hidden_init_scale: float = 2.0**0.5
+    actor_out_init_scale: float = 0.01
+    critic_out_init_scale: float = 1.0
+    head_init_scale: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters (rsl_rl defaults).
+
+    Attributes:
+      gamma: discount per policy step (50 Hz in the paper).
+      gae_lambda: GAE λ.
+      clip_eps: PPO ratio clip ε.
+      value_clip_eps: clip range of the value prediction around the rollout value.
+      value_coef: weight of the (clipped) value loss.
+      entropy_coef: weight of the entropy bonus (subtracted from the loss).
+      learning_rate: initial learning rate of the actor and critic (Adam).
+      lr_schedule: 'fixed' or 'adaptive' (rsl_rl KL-adaptive: lr /= lr_factor if
+        kl > 2 * desired_kl, lr *= lr_factor if kl < desired_kl / 2, clamped to
+        [min_lr, max_lr]; applied before every minibatch step).
+      desired_kl: target KL(old || new) per minibatch for the adaptive schedule.
+      lr_factor: multiplicative step of the adaptive schedule (1.5 in rsl_rl).
+      min_lr, max_lr: clamp of the adaptive learning rate.
+      max_grad_norm: global gradient-norm clip (optax.clip_by_global_norm), applied to the
+        actor+critic gradient and, separately, to the encoder+decoder gradient.
+      num_epochs: passes over each rollout batch.
+      num_minibatches: minibatches per epoch (num_envs * num_steps must be divisible).
+      normalize_advantages: normalise advantages to zero mean / unit std over the batch.
+      adam_eps: Adam ε.
+    """
+
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    value_clip_eps: float = 0.2
+    value_coef: float = 1.0
+    entropy_coef: float = 0.01
+    learning_rate: float = 1e-3
+    lr_schedule: str = "adaptive"
+    desired_kl: float = 0.01
+    lr_factor: float = 1.5
+    min_lr: float = 1e-5
+    max_lr: float = 1e-2
+    max_grad_norm: float = 1.0
+    num_epochs: int = 5
+    num_minibatches: int = 4
+    normalize_advantages: bool = True
+    adam_eps: float = 1e-8
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimatorConfig:
+    """β-VAE encoder/decoder and explicit-estimation losses.
+
+    Every loss term is a per-sample mean over the valid samples of a minibatch (invalid =
+    non-finite transitions); vector MSEs are additionally averaged over their components,
+    the KL is the KL of one sample's diagonal Gaussian posterior to N(0, I) (summed over the
+    latent dimensions) averaged over samples.
+
+    Attributes:
+      beta: weight of the KL term (paper: β = 0.005).
+      velocity_coef: weight of the base-velocity MSE (m/s)^2.
+      contact_coef: weight of the foot-contact binary cross-entropy.
+      reconstruction_coef: weight of the MSE of the reconstructed (normalised) o_{t+1}.
+      learning_rate: fixed Adam learning rate of the encoder and decoder.
+      actor_grad_to_encoder: if False (default) the actor sees stop_gradient(μ_t, v̂_t) and
+        the encoder is trained only by the estimator loss; if True the PPO surrogate's
+        gradient also reaches the encoder (through the enabled heads only).
+    """
+
+    beta: float = 0.005
+    velocity_coef: float = 1.0
+    contact_coef: float = 1.0
+    reconstruction_coef: float = 1.0
+    learning_rate: float = 1e-3
+    actor_grad_to_encoder: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training loop.
+
+    Attributes:
+      num_envs: environments stepped in parallel (vmapped).
+      num_steps: rollout length per iteration (policy steps per env).
+      iterations_per_chunk: PPO iterations run as one lax.scan by train_chunk (the unit of
+        checkpointing).
+      num_chunks: chunks run by train() (total iterations = num_chunks * iterations_per_chunk).
+      normalize_observations: keep running mean/std (brax running_statistics, Welford) of
+        o_t and of the privileged state; the history uses o_t's statistics.
+      obs_clip: clip of normalised observations (None = no clip).
+      network, ppo, estimator: sub-configs.
+    """
+
+    num_envs: int = 4096
+    num_steps: int = 24
+    iterations_per_chunk: int = 50
+    num_chunks: int = 30
+    normalize_observations: bool = True
+    obs_clip: float | None = 10.0
+    network: NetworkConfig = NetworkConfig()
+    ppo: PPOConfig = PPOConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per iteration (num_envs * num_steps)."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        """Transitions per minibatch."""
+        return self.batch_size // self.ppo.num_minibatches
+
+    def validate(self) -> None:
+        """Raise ValueError for inconsistent settings."""
+        if self.batch_size % self.ppo.num_minibatches:
+            raise ValueError(
+                f"num_envs * num_steps = {self.batch_size} is not divisible by "
+                f"num_minibatches = {self.ppo.num_minibatches}")
+        if self.ppo.lr_schedule not in ("fixed", "adaptive"):
+            raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
+        for name in ("num_envs", "num_steps", "iterations_per_chunk", "num_chunks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")

@@ -1,0 +1,108 @@
+"""PPO and estimator losses as pure functions of (params, batch).
+
+Every term is a per-sample mean over the *valid* samples of the batch (transitions flagged
+non-finite have weight 0); vector-valued squared errors are also averaged over components;
+the VAE KL is summed over latent dimensions (one sample's KL) and averaged over samples.
+
+Terms of a head disabled by the variant mask are multiplied by 0, so that head's parameters
+get exactly zero gradient; their unweighted values are still reported in the aux dict.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from omega.agents import distributions
+from omega.agents.config import EstimatorConfig, PPOConfig
+from omega.agents.networks import Networks, actor_input
+from omega.agents.types import Batch
+
+Params = Dict[str, dict]
+Aux = Dict[str, jax.Array]
+
+
+def masked_mean(x: jax.Array, weights: jax.Array) -> jax.Array:
+    """Σ w·x / max(Σ w, 1) over all axes; x and weights of the same shape."""
+    x = jnp.where(weights > 0, x, 0.0)
+    return jnp.sum(weights * x) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def ppo_loss(nets: Networks, params: Params, batch: Batch, variant: jax.Array,
+             cfg: PPOConfig, actor_grad_to_encoder: bool) -> Tuple[jax.Array, Aux]:
+    """Clipped surrogate + value_coef * clipped value loss - entropy_coef * entropy.
+
+    Returns (loss, aux) with aux keys 'policy', 'value', 'entropy', 'kl' (analytic
+    KL(π_old || π_new), mean over valid samples), 'clip_fraction'.
+    """
+    tr = batch.transition
+    w = tr.valid
+    enc = nets.encoder.apply(params["encoder"], tr.history)
+    x = actor_input(enc.latent_mean, enc.velocity, tr.state, variant,
+                    stop_encoder_grad=not actor_grad_to_encoder)
+    mean, log_std = nets.actor.apply(params["actor"], x)
+    logp = distributions.log_prob(tr.action, mean, log_std)
+    ratio = jnp.exp(logp - tr.log_prob)
+    adv = batch.advantage
+    surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv)
+    policy_loss = -masked_mean(surrogate, w)
+
+    value = nets.critic.apply(params["critic"], tr.privileged_state)
+    value_clipped = tr.value + jnp.clip(value - tr.value, -cfg.value_clip_eps, cfg.value_clip_eps)
+    value_loss = masked_mean(jnp.maximum((value - batch.ret) ** 2,
+                                         (value_clipped - batch.ret) ** 2), w)
+    ent = masked_mean(distributions.entropy(log_std), w)
+    kl = masked_mean(distributions.kl(tr.mean, tr.log_std, mean, log_std), w)
+    clip_frac = masked_mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32), w)
+
+    loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * ent
+    return loss, {"policy": policy_loss, "value": value_loss, "entropy": ent,
+                  "kl": jax.lax.stop_gradient(kl), "clip_fraction": clip_frac}
+
+
+def estimator_loss(nets: Networks, params: Params, history: jax.Array, next_state: jax.Array,
+                   target: jax.Array, weights: jax.Array, variant: jax.Array,
+                   cfg: EstimatorConfig, key: jax.Array) -> Tuple[jax.Array, Aux]:
+    """β-VAE + explicit-estimation loss of the encoder φ and decoder.
+
+    Args:
+      history: (B, H, obs) normalised history; next_state: (B, obs) normalised o_{t+1}.
+      target: (B, 4) true [v_x, v_y, v_z] (m/s) and contact in {0, 1}.
+      weights: (B,) sample weights (valid mask).
+      variant: (2,) [use_latent, use_estimate].
+      key: PRNG key of the reparameterised latent sample fed to the decoder.
+
+    loss = use_estimate * (velocity_coef * MSE_v + contact_coef * BCE_c)
+         + use_latent * (reconstruction_coef * MSE_recon + β * KL)
+    """
+    enc = nets.encoder.apply(params["encoder"], history)
+    vel_mse = masked_mean(jnp.mean((enc.velocity - target[..., :3]) ** 2, axis=-1), weights)
+    contact_bce = masked_mean(optax.sigmoid_binary_cross_entropy(enc.contact_logit, target[..., 3]),
+                              weights)
+    std = jnp.exp(0.5 * enc.latent_logvar)
+    z = enc.latent_mean + std * jax.random.normal(key, enc.latent_mean.shape)
+    recon = nets.decoder.apply(params["decoder"], z)
+    recon_mse = masked_mean(jnp.mean((recon - next_state) ** 2, axis=-1), weights)
+    kl = masked_mean(-0.5 * jnp.sum(1.0 + enc.latent_logvar - enc.latent_mean**2
+                                    - jnp.exp(enc.latent_logvar), axis=-1), weights)
+    use_latent, use_estimate = variant[0], variant[1]
+    loss = (use_estimate * (cfg.velocity_coef * vel_mse + cfg.contact_coef * contact_bce)
+            + use_latent * (cfg.reconstruction_coef * recon_mse + cfg.beta * kl))
+    return loss, {"velocity": vel_mse, "contact": contact_bce,
+                  "reconstruction": recon_mse, "kl_latent": kl}
+
+
+def total_loss(params: Params, nets: Networks, batch: Batch, variant: jax.Array,
+               ppo_cfg: PPOConfig, est_cfg: EstimatorConfig,
+               key: jax.Array) -> Tuple[jax.Array, Aux]:
+    """PPO loss + estimator loss (the two touch disjoint parameters unless
+    ``est_cfg.actor_grad_to_encoder``). Returns (loss, aux with both losses' terms)."""
+    l_ppo, aux_ppo = ppo_loss(nets, params, batch, variant, ppo_cfg, est_cfg.actor_grad_to_encoder)
+    tr = batch.transition
+    l_est, aux_est = estimator_loss(nets, params, tr.history, tr.next_state, tr.estimator_target,
+                                    tr.valid, variant, est_cfg, key)
+    aux = {**aux_ppo, **aux_est, "ppo": l_ppo, "estimator": l_est}
+    return l_ppo + l_est, aux

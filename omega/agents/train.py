@@ -1,0 +1,231 @@
+"""Whole-training-in-one-jit PPO with the β-VAE estimator (purejaxrl-style structure).
+
+``make_trainer(config, env)`` returns pure functions
+
+* ``init(key, variant) -> TrainState``
+* ``train_chunk(state) -> (state, metrics)``: ``config.iterations_per_chunk`` iterations as
+  one ``lax.scan``; each iteration = rollout scan (num_steps × vmapped num_envs) -> GAE ->
+  num_epochs × num_minibatches updates of actor, critic, encoder and decoder -> running
+  observation statistics update. Metrics have a leading (iterations_per_chunk,) axis.
+* ``train(key, variant) -> (state, metrics)``: init + ``config.num_chunks`` chunks.
+
+All are jittable and vmappable: ``jax.jit(jax.vmap(train_chunk))`` over a batch of states
+(seeds × variants) runs an ablation sweep as one program. The variant is data in the state.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Dict, NamedTuple, Tuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from omega.agents.config import TrainConfig
+from omega.agents.gae import compute_gae
+from omega.agents.losses import masked_mean, total_loss
+from omega.agents.networks import Networks, init_params, make_networks
+from omega.agents.normalization import ObsStats, init_obs_stats, update_obs_stats
+from omega.agents.rollout import EpisodeTracker, make_rollout
+from omega.agents.types import Batch, Transition
+from omega.agents.variants import variant_array
+
+Metrics = Dict[str, jax.Array]
+
+POLICY_KEYS = ("actor", "critic")
+ESTIMATOR_KEYS = ("encoder", "decoder")
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that evolves during training (a pytree; checkpointed as a whole).
+
+    params: {'encoder', 'decoder', 'actor', 'critic'} flax variables.
+    policy_opt_state / estimator_opt_state: optax states of the actor+critic and the
+      encoder+decoder optimisers (clip_by_global_norm -> scale_by_adam; the learning rate is
+      applied separately so it can adapt).
+    obs_stats: running observation statistics.  env_state: batched (num_envs) env state.
+    tracker: running episode return/length per env.  rng: raw uint32 PRNG key (2,).
+    iteration: () int32 completed iterations.  learning_rate: () float32 actor/critic lr.
+    variant: (2,) float32 [use_latent, use_estimate].
+    """
+
+    params: Dict[str, Any]
+    policy_opt_state: Any
+    estimator_opt_state: Any
+    obs_stats: ObsStats
+    env_state: Any
+    tracker: EpisodeTracker
+    rng: jax.Array
+    iteration: jax.Array
+    learning_rate: jax.Array
+    variant: jax.Array
+
+
+class Trainer(NamedTuple):
+    """Pure functions built by make_trainer (see module docstring)."""
+
+    init: Callable[[jax.Array, Any], TrainState]
+    train_chunk: Callable[[TrainState], Tuple[TrainState, Metrics]]
+    train: Callable[[jax.Array, Any], Tuple[TrainState, Metrics]]
+    networks: Networks
+    config: TrainConfig
+
+
+def _raw_key(key: jax.Array) -> jax.Array:
+    """Accept both typed keys and raw uint32 keys; store raw (orbax-friendly)."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    return key
+
+
+def _subtree(tree: Dict[str, Any], keys) -> Dict[str, Any]:
+    return {k: tree[k] for k in keys}
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def adapt_learning_rate(lr: jax.Array, kl: jax.Array, desired_kl: float, factor: float,
+                        min_lr: float, max_lr: float) -> jax.Array:
+    """rsl_rl's KL-adaptive rule: lr /= factor if kl > 2·desired, lr *= factor if
+    kl < desired/2, clamped to [min_lr, max_lr]."""
+    lr = jnp.where(kl > 2.0 * desired_kl, lr / factor, lr)
+    lr = jnp.where(kl < 0.5 * desired_kl, lr * factor, lr)
+    return jnp.clip(lr, min_lr, max_lr)
+
+
+def make_trainer(config: TrainConfig, env: Any) -> Trainer:
+    """Build init / train_chunk / train for an env with the documented interface."""
+    config.validate()
+    ppo, est = config.ppo, config.estimator
+    nets = make_networks(config.network, env.observation_size, env.privileged_size,
+                         env.history_len, env.action_size)
+    rollout = make_rollout(env, nets, config)
+    policy_tx = optax.chain(optax.clip_by_global_norm(ppo.max_grad_norm),
+                            optax.scale_by_adam(eps=ppo.adam_eps))
+    estimator_tx = optax.chain(optax.clip_by_global_norm(ppo.max_grad_norm),
+                               optax.scale_by_adam(eps=ppo.adam_eps))
+    N, T = config.num_envs, config.num_steps
+    B, M = config.batch_size, ppo.num_minibatches
+    grad_fn = jax.value_and_grad(total_loss, has_aux=True)
+
+    def init(key: jax.Array, variant) -> TrainState:
+        key = _raw_key(key)
+        k_params, k_env, k_rng = jax.random.split(key, 3)
+        params = init_params(nets, k_params)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
+        return TrainState(
+            params=params,
+            policy_opt_state=policy_tx.init(_subtree(params, POLICY_KEYS)),
+            estimator_opt_state=estimator_tx.init(_subtree(params, ESTIMATOR_KEYS)),
+            obs_stats=init_obs_stats(env.observation_size, env.privileged_size),
+            env_state=env_state, tracker=EpisodeTracker.zeros(N), rng=k_rng,
+            iteration=jnp.zeros((), jnp.int32),
+            learning_rate=jnp.asarray(ppo.learning_rate, jnp.float32),
+            variant=variant_array(variant))
+
+    def sgd_step(carry, xs):
+        params, p_opt, e_opt, lr, variant = carry
+        batch, key = xs
+        (loss, aux), grads = grad_fn(params, nets, batch, variant, ppo, est, key)
+        if ppo.lr_schedule == "adaptive":
+            lr = adapt_learning_rate(lr, aux["kl"], ppo.desired_kl, ppo.lr_factor,
+                                     ppo.min_lr, ppo.max_lr)
+        p_grads, e_grads = _subtree(grads, POLICY_KEYS), _subtree(grads, ESTIMATOR_KEYS)
+        p_upd, p_opt = policy_tx.update(p_grads, p_opt)
+        e_upd, e_opt = estimator_tx.update(e_grads, e_opt)
+        p_upd = jax.tree_util.tree_map(lambda u: -lr * u, p_upd)
+        e_upd = jax.tree_util.tree_map(lambda u: -est.learning_rate * u, e_upd)
+        params = {**optax.apply_updates(_subtree(params, POLICY_KEYS), p_upd),
+                  **optax.apply_updates(_subtree(params, ESTIMATOR_KEYS), e_upd)}
+        aux = {**aux, "total": loss, "grad_norm": optax.global_norm(grads), "learning_rate": lr}
+        return (params, p_opt, e_opt, lr, variant), aux
+
+    def iteration(state: TrainState, _) -> Tuple[TrainState, Metrics]:
+        rng, k_roll, k_sgd = jax.random.split(state.rng, 3)
+        env_state, tracker, traj, stats = rollout(state.params, state.obs_stats, state.variant,
+                                                  state.env_state, state.tracker, k_roll)
+        adv, ret = compute_gae(traj.reward, traj.value, traj.next_value, traj.done,
+                               traj.truncation, ppo.gamma, ppo.gae_lambda)
+        valid = traj.valid
+        adv = jnp.where(valid > 0, adv, 0.0)
+        if ppo.normalize_advantages:
+            mu = masked_mean(adv, valid)
+            var = masked_mean((adv - mu) ** 2, valid)
+            adv = (adv - mu) / (jnp.sqrt(var) + 1e-8)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]),
+                                      Batch(transition=traj, advantage=adv, ret=ret))
+
+        def epoch(carry, key):
+            k_perm, k_mb = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, B)
+            mbs = jax.tree_util.tree_map(
+                lambda x: jnp.take(x, perm, axis=0).reshape((M, B // M) + x.shape[1:]), flat)
+            return jax.lax.scan(sgd_step, carry, (mbs, jax.random.split(k_mb, M)))
+
+        carry = (state.params, state.policy_opt_state, state.estimator_opt_state,
+                 state.learning_rate, state.variant)
+        (params, p_opt, e_opt, lr, _), aux = jax.lax.scan(
+            epoch, carry, jax.random.split(k_sgd, ppo.num_epochs))
+
+        obs_stats = state.obs_stats
+        if config.normalize_observations:
+            obs_stats = update_obs_stats(
+                obs_stats, traj.raw_state.reshape(B, -1),
+                traj.raw_privileged_state.reshape(B, -1), valid.reshape(B))
+
+        losses = jax.tree_util.tree_map(jnp.mean, aux)
+        finite = _all_finite(losses) & _all_finite(params)
+        done = stats["done"]
+        n_done = jnp.sum(done)
+        undefined = jnp.where(n_done > 0, 1.0, jnp.nan)
+        metrics: Metrics = {
+            "iteration": state.iteration + 1,
+            "env_steps": (state.iteration + 1) * (N * T),
+            "mean_reward": masked_mean(stats["reward"], valid),
+            "episodes_finished": n_done,
+            "episode_return": jnp.sum(stats["episode_return"]) / jnp.maximum(n_done, 1) * undefined,
+            "episode_length": jnp.sum(stats["episode_length"]) / jnp.maximum(n_done, 1) * undefined,
+            "survival_rate": jnp.sum(stats["truncation"]) / jnp.maximum(n_done, 1) * undefined,
+            "nonfinite_count": jnp.sum(1.0 - valid),
+            "loss/total": losses["total"], "loss/policy": losses["policy"],
+            "loss/value": losses["value"], "loss/entropy": losses["entropy"],
+            "loss/velocity": losses["velocity"], "loss/contact": losses["contact"],
+            "loss/reconstruction": losses["reconstruction"], "loss/kl_latent": losses["kl_latent"],
+            "loss/estimator": losses["estimator"],
+            "approx_kl": losses["kl"], "clip_fraction": losses["clip_fraction"],
+            "grad_norm": losses["grad_norm"], "learning_rate": lr,
+            "action_std": jnp.mean(jnp.exp(params["actor"]["params"]["log_std"])),
+            "finite": finite,
+        }
+        for k, v in stats.items():
+            if k.startswith("env/"):
+                metrics[k] = masked_mean(v, valid)
+        new_state = state.replace(
+            params=params, policy_opt_state=p_opt, estimator_opt_state=e_opt,
+            obs_stats=obs_stats, env_state=env_state, tracker=tracker, rng=rng,
+            iteration=state.iteration + 1, learning_rate=lr)
+        return new_state, metrics
+
+    def train_chunk(state: TrainState) -> Tuple[TrainState, Metrics]:
+        return jax.lax.scan(iteration, state, None, length=config.iterations_per_chunk)
+
+    def train(key: jax.Array, variant) -> Tuple[TrainState, Metrics]:
+        state = init(key, variant)
+        state, metrics = jax.lax.scan(lambda s, _: train_chunk(s), state, None,
+                                      length=config.num_chunks)
+        metrics = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), metrics)
+        return state, metrics
+
+    return Trainer(init=init, train_chunk=train_chunk, train=train, networks=nets, config=config)
+
+
+def make_train(config: TrainConfig, env: Any) -> Callable[[jax.Array, Any], Tuple[TrainState, Metrics]]:
+    """``train(key, variant) -> (final TrainState, metrics)``; see make_trainer for the
+    chunked form (init / train_chunk) used with checkpointing."""
+    return make_trainer(config, env).train
