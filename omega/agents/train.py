@@ -80,6 +80,11 @@ def _raw_key(key: jax.Array) -> jax.Array:
     return key
 
 
+def _strong(x: Any) -> jax.Array:
+    x = jnp.asarray(x)
+    return jnp.asarray(x, dtype=x.dtype)
+
+
 def _subtree(tree: Dict[str, Any], keys) -> Dict[str, Any]:
     return {k: tree[k] for k in keys}
 
@@ -119,7 +124,7 @@ def make_trainer(config: TrainConfig, env: Any) -> Trainer:
         k_params, k_env, k_rng = jax.random.split(key, 3)
         params = init_params(nets, k_params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
-        return TrainState(
+        state = TrainState(
             params=params,
             policy_opt_state=policy_tx.init(_subtree(params, POLICY_KEYS)),
             estimator_opt_state=estimator_tx.init(_subtree(params, ESTIMATOR_KEYS)),
@@ -128,6 +133,9 @@ def make_trainer(config: TrainConfig, env: Any) -> Trainer:
             iteration=jnp.zeros((), jnp.int32),
             learning_rate=jnp.asarray(ppo.learning_rate, jnp.float32),
             variant=variant_array(variant))
+        # No weak types and no Python scalars: a state restored from a checkpoint then has
+        # exactly the same avals, so the jitted train_chunk is not recompiled after resume.
+        return jax.tree_util.tree_map(_strong, state)
 
     def sgd_step(carry, xs):
         params, p_opt, e_opt, lr, variant = carry

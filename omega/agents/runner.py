@@ -1,0 +1,209 @@
+"""Host-side driver: train chunk by chunk, checkpoint after each, resume, log progress.
+
+Works with a single TrainState or a batched one (leading run axis from ``jax.vmap``): the
+metrics of ``train_chunk`` then have shape (runs, iterations_per_chunk) and every JSONL row
+carries its run index.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import jax
+import numpy as np
+
+from omega.agents import checkpoint as ckpt
+
+METRICS_FILE = "metrics.jsonl"
+
+
+class TrainingDiverged(RuntimeError):
+    """Raised when a chunk produced non-finite losses or parameters.
+
+    Attributes: iteration (first bad iteration, 1-based), run (run index or None),
+    last_good_step (latest checkpoint step kept, or None).
+    """
+
+    def __init__(self, message: str, iteration: int, run: Optional[int],
+                 last_good_step: Optional[int]):
+        super().__init__(message)
+        self.iteration, self.run, self.last_good_step = iteration, run, last_good_step
+
+
+def _to_py(x: Any):
+    x = np.asarray(x)
+    if x.dtype == bool:
+        return bool(x)
+    if np.issubdtype(x.dtype, np.integer):
+        return int(x)
+    v = float(x)
+    return None if not math.isfinite(v) else v
+
+
+def metric_rows(metrics: Dict[str, np.ndarray], chunk: int) -> List[Dict[str, Any]]:
+    """Per-iteration (and per-run, if batched) JSON-ready rows; NaN/inf -> None."""
+    it = np.asarray(metrics["iteration"])
+    batched = it.ndim == 2
+    runs = it.shape[0] if batched else 1
+    rows = []
+    for r in range(runs):
+        for i in range(it.shape[-1]):
+            row: Dict[str, Any] = {"chunk": chunk}
+            if batched:
+                row["run"] = r
+            for k, v in metrics.items():
+                v = np.asarray(v)
+                row[k] = _to_py(v[r, i] if batched else v[i])
+            rows.append(row)
+    return rows
+
+
+def _weighted(values: np.ndarray, weights: np.ndarray) -> float:
+    w = np.where(np.isfinite(values), weights, 0.0)
+    return float(np.sum(np.nan_to_num(values) * w) / np.sum(w)) if np.sum(w) > 0 else float("nan")
+
+
+def summarize_chunk(metrics: Dict[str, np.ndarray]) -> Dict[str, float]:
+    """Chunk summary over iterations (and runs): episode statistics weighted by the number of
+    finished episodes, counts summed, iteration/env_steps the maximum, the rest averaged."""
+    n = np.asarray(metrics["episodes_finished"], np.float64)
+    out = {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        if k in ("episode_return", "episode_length", "survival_rate"):
+            out[k] = _weighted(v, n)
+        elif k in ("iteration", "env_steps"):
+            out[k] = float(np.max(v))
+        elif k in ("nonfinite_count", "episodes_finished"):
+            out[k] = float(np.sum(v))
+        else:
+            out[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+    return out
+
+
+def format_progress(chunk: int, num_chunks: int, summary: Dict[str, float], steps_per_s: float,
+                    runs: Optional[int]) -> str:
+    """One progress line."""
+    s = summary
+    head = f"[{runs} runs, mean] " if runs else ""
+    return (f"{head}chunk {chunk + 1}/{num_chunks} | it {int(s['iteration'])} | "
+            f"steps {int(s['env_steps'])} | {steps_per_s:,.0f} steps/s | "
+            f"return {s['episode_return']:.3f} | ep len {s['episode_length']:.1f} | "
+            f"survival {s['survival_rate']:.2f} | reward {s['mean_reward']:.4f} | "
+            f"pol {s['loss/policy']:.4f} val {s['loss/value']:.4f} ent {s['loss/entropy']:.3f} "
+            f"vel {s['loss/velocity']:.4f} con {s['loss/contact']:.4f} "
+            f"rec {s['loss/reconstruction']:.4f} kl_z {s['loss/kl_latent']:.3f} | "
+            f"kl {s['approx_kl']:.4f} lr {s['learning_rate']:.2e} | "
+            f"nonfinite {int(s['nonfinite_count'])}")
+
+
+def _tensorboard_writer(out_dir: str, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tensorboardX import SummaryWriter  # optional dependency
+    except Exception:  # pragma: no cover - optional
+        return None
+    return SummaryWriter(os.path.join(out_dir, "tensorboard"))
+
+
+def _truncate_metrics(path: str, keep_below_chunk: int) -> None:
+    """Drop rows of chunks that have no checkpoint (written before an interruption)."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        rows = [line for line in f if line.strip()]
+    kept = [line for line in rows if json.loads(line).get("chunk", -1) < keep_below_chunk]
+    if len(kept) != len(rows):
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(kept)
+        os.replace(tmp, path)
+
+
+def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], init_state: Any,
+                 num_chunks: int, out_dir: str, *, max_to_keep: Optional[int] = 3,
+                 tensorboard: bool = True, print_fn: Callable[[str], None] = print) -> Tuple[Any, Dict]:
+    """Train ``num_chunks`` chunks with checkpointing and resumption.
+
+    Args:
+      train_chunk_fn: (jitted) ``state -> (state, metrics)``, e.g. ``jax.jit(trainer.train_chunk)``
+        or ``jax.jit(jax.vmap(trainer.train_chunk))``.
+      init_state: the initial state; also the restore target (structure/shapes/dtypes).
+      num_chunks: total chunks of the run (a resumed run continues to this number).
+      out_dir: run directory: ``checkpoints/``, ``metrics.jsonl``, ``tensorboard/``.
+      max_to_keep: checkpoints kept (None: all).
+      tensorboard: write TensorBoard scalars if tensorboardX is importable.
+      print_fn: where the one-line-per-chunk progress goes.
+
+    Returns:
+      (final state, host metrics of the last chunk run; {} if nothing was left to run).
+
+    Raises:
+      TrainingDiverged: a chunk produced non-finite losses/parameters. Its state is not saved;
+        the last good checkpoint stays the latest.
+      ValueError: the latest checkpoint is corrupt / doesn't match ``init_state``.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), max_to_keep)
+    metrics_path = os.path.join(out_dir, METRICS_FILE)
+    state, start = init_state, 0
+    restored = ckpt.restore_latest(manager, init_state)
+    if restored is not None:
+        start, state, meta = restored
+        print_fn(f"resumed from checkpoint {start} (iteration {meta.get('iteration')}) in {out_dir}")
+    _truncate_metrics(metrics_path, start)
+    writer = _tensorboard_writer(out_dir, tensorboard)
+    last: Dict[str, Any] = {}
+    try:
+        for chunk in range(start, num_chunks):
+            t0 = time.perf_counter()
+            new_state, metrics = train_chunk_fn(state)
+            metrics = jax.device_get(metrics)
+            jax.block_until_ready(new_state)
+            elapsed = time.perf_counter() - t0
+            metrics = {k: np.asarray(v) for k, v in metrics.items()}
+            batched = metrics["iteration"].ndim == 2
+            finite = np.asarray(metrics["finite"], bool)
+            if not finite.all():
+                bad = np.argwhere(~finite)[0]
+                run = int(bad[0]) if batched else None
+                it = int(metrics["iteration"][tuple(bad)])
+                good = manager.latest_step()
+                msg = (f"non-finite loss or parameters at iteration {it}"
+                       f"{f' (run {run})' if batched else ''} in chunk {chunk + 1}; stopping. "
+                       f"Last good checkpoint: "
+                       f"{'none' if good is None else os.path.join(str(manager.directory), str(good))}")
+                print_fn(msg)
+                raise TrainingDiverged(msg, it, run, good)
+            rows = metric_rows(metrics, chunk)
+            with open(metrics_path, "a") as f:
+                for row in rows:
+                    f.write(json.dumps(row) + "\n")
+            if writer is not None:
+                for row in rows:
+                    prefix = f"run_{row['run']}/" if batched else ""
+                    for k, v in row.items():
+                        if k not in ("chunk", "run", "iteration") and isinstance(v, (int, float)) \
+                                and not isinstance(v, bool):
+                            writer.add_scalar(prefix + k, v, row["iteration"])
+                writer.flush()
+            env_steps = metrics["env_steps"]
+            per_iter = env_steps[..., 0] / np.maximum(metrics["iteration"][..., 0], 1)
+            steps = float(np.sum(env_steps[..., -1] - env_steps[..., 0] + per_iter))
+            summary = summarize_chunk(metrics)
+            print_fn(format_progress(chunk, num_chunks, summary, steps / max(elapsed, 1e-9),
+                                     metrics["iteration"].shape[0] if batched else None))
+            ckpt.save_checkpoint(manager, chunk + 1, new_state,
+                                 {"chunk": chunk + 1, "iteration": int(np.max(metrics["iteration"])),
+                                  "runs": int(metrics["iteration"].shape[0]) if batched else None})
+            state, last = new_state, metrics
+    finally:
+        if writer is not None:
+            writer.close()
+        manager.close()
+    return state, last

@@ -1,0 +1,171 @@
+"""Configuration of the hopping environment: rates, commands, rewards, randomization, pushes.
+
+Every number is named here with its source: ``paper`` (learning_to_hop_paper.tex), ``ref``
+(omega_robot.md) or ``chosen`` (ours). Configs are frozen dataclasses; change one field with
+``dataclasses.replace(cfg, field=value)``. :func:`validate` rejects bad ones with a clear message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from omega.physics.terrain import TerrainConfig
+
+REWARD_TERMS = (
+    "tracking_lin_vel", "tracking_yaw_rate", "stance_contact", "swing_no_contact", "swing_clearance",
+    "orientation", "base_height", "ang_vel_xy", "lin_vel_z", "torque", "action_rate",
+    "joint_limit", "termination", "alive",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    """Reward weights (per control step; the step reward is Σ weight·term·dt) and shapes (chosen;
+    the paper names the three groups — tracking, phase schedule, auxiliary — but not values)."""
+
+    weights: tuple = (
+        ("tracking_lin_vel", 2.0),   # exp(−|v_xy − v_cmd|² / σ²)
+        ("tracking_yaw_rate", 0.5),  # exp(−ω_z² / σ_ω²): hold heading
+        ("stance_contact", 1.0),     # contact while φ < 0
+        ("swing_no_contact", 1.0),   # no contact while φ > 0
+        ("swing_clearance", 1.0),    # min(clearance, target)/target while φ > 0
+        ("orientation", -5.0),       # roll² + pitch² [rad²]
+        ("base_height", -2.0),       # (h − h_target)² during stance half only [m²]
+        ("ang_vel_xy", -0.05),       # ω_x² + ω_y² [rad²/s²]
+        ("lin_vel_z", 0.0),          # v_z² (off: hopping needs vertical speed)
+        ("torque", -1e-3),           # Σ τ_P² [N²m²]
+        ("action_rate", -0.05),      # |a_t − a_{t−1}|² [rad²]
+        ("joint_limit", -2.0),       # Σ violation of the soft motor range [rad]
+        ("termination", -20.0),      # 1 on a failure (not on a timeout); not scaled by dt
+        ("alive", 0.5),              # 1 each step
+    )
+    tracking_sigma: float = 0.25  # [m/s] chosen
+    yaw_rate_sigma: float = 0.5  # [rad/s] chosen
+    clearance_target_m: float = 0.04  # chosen: the acceptance asks ≥ 2 cm at apex
+    base_height_target_m: float = 0.40  # chosen: hip plane above ground during stance
+    soft_limit_margin_rad: float = math.radians(5.0)  # chosen: penalty starts 5° inside the range
+
+    def weight(self, name: str) -> float:
+        return dict(self.weights)[name]
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    """Per-episode domain randomization ranges (chosen), as (min, max); a range (1, 1) or (0, 0)
+    turns that item off."""
+
+    base_mass_scale: tuple = (0.85, 1.15)
+    link_mass_scale: tuple = (0.8, 1.2)
+    com_offset_m: tuple = (-0.01, 0.01)  # each axis, base CoM
+    friction: tuple = (0.4, 1.2)
+    motor_strength: tuple = (0.85, 1.1)
+    kp_scale: tuple = (0.85, 1.15)
+    kd_scale: tuple = (0.7, 1.3)
+    latency_substeps: tuple = (0, 2)  # integer range, inclusive: action applied this many PD periods late
+    obs_noise_scale: tuple = (0.5, 1.5)
+    leg_length_scale: tuple = (0.99, 1.01)  # D and d (manufacturing tolerance)
+
+    @staticmethod
+    def off() -> "RandomizationConfig":
+        one, zero = (1.0, 1.0), (0.0, 0.0)
+        return RandomizationConfig(one, one, zero, (0.8, 0.8), one, one, one, (0, 0), (0.0, 0.0), one)
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig:
+    """Sensor noise standard deviations at obs_noise_scale = 1 (chosen)."""
+
+    motor_pos_rad: float = 0.005
+    rpy_rad: float = 0.01
+    ang_vel_rad_s: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class PushConfig:
+    """Pushes: random base-velocity kicks in training; one scheduled push for evaluation.
+
+    The paper's evaluation push: +0.4 m/s on the base linear velocity at t = 5.7 s (paper).
+    """
+
+    random_interval_s: float = 4.0  # chosen: mean time between random kicks (0 = none)
+    random_max_m_s: float = 0.3  # chosen: each horizontal component uniform in ±this
+    scheduled_time_s: float = -1.0  # < 0: no scheduled push
+    scheduled_velocity_m_s: tuple = (0.0, 0.0, 0.0)  # world frame added to the base velocity
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The hopping task on the serial template.
+
+    Rates: policy 50 Hz (paper); PD and physics at ``pd_hz`` = 200 Hz, the paper's simulator
+    (the robot runs its PD at 500 Hz; set pd_hz=500 to match it).
+    """
+
+    policy_hz: float = 50.0  # paper
+    pd_hz: float = 200.0  # paper (simulator)
+    kp: float = 20.0  # paper
+    kd: float = 0.5  # paper
+    episode_length_s: float = 10.0  # chosen for training; evaluation uses 20 s
+    history_len: int = 5  # paper: H = 5 (0.1 s)
+    planar: bool = False  # 2D mode: base in the world x–z plane (robot experiments)
+    # commands (in-distribution ranges; evaluation may go beyond)
+    cmd_vx_range: tuple = (-0.3, 0.3)  # [m/s] chosen
+    cmd_vy_range: tuple = (-0.3, 0.3)  # [m/s] chosen
+    period_range: tuple = (0.36, 0.44)  # [s] chosen around the paper's 0.38–0.4 s
+    # action: a = nominal + scale·raw, clipped to the motor range
+    nominal_motor_rad: float = 0.3  # chosen: foot ≈ 0.42 m below the hip plane
+    action_scale_rad: float = 0.5  # chosen
+    # initial state
+    init_height_m: float = 0.05  # chosen: foot this far above the ground at reset
+    init_tilt_rad: float = 0.05  # chosen: roll/pitch uniform in ±this
+    # failure detection
+    max_tilt_rad: float = math.radians(45.0)  # chosen
+    min_base_height_m: float = 0.15  # chosen: the drum would touch the ground below this
+    terrain: TerrainConfig = TerrainConfig()
+    rewards: RewardConfig = RewardConfig()
+    randomization: RandomizationConfig = RandomizationConfig()
+    noise: NoiseConfig = NoiseConfig()
+    push: PushConfig = PushConfig()
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.pd_hz / self.policy_hz))
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.policy_hz
+
+    @property
+    def physics_dt(self) -> float:
+        return 1.0 / self.pd_hz
+
+    @property
+    def episode_steps(self) -> int:
+        return int(round(self.episode_length_s * self.policy_hz))
+
+
+def validate(cfg: EnvConfig) -> EnvConfig:
+    """Raise ``ValueError`` with a clear message for a bad configuration; return it otherwise."""
+    ratio = cfg.pd_hz / cfg.policy_hz
+    if cfg.policy_hz <= 0 or cfg.pd_hz <= 0 or abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
+        raise ValueError(f"pd_hz ({cfg.pd_hz}) must be a positive integer multiple of policy_hz ({cfg.policy_hz})")
+    ranges = {
+        "cmd_vx_range": cfg.cmd_vx_range, "cmd_vy_range": cfg.cmd_vy_range, "period_range": cfg.period_range,
+        **{f"randomization.{f.name}": getattr(cfg.randomization, f.name) for f in dataclasses.fields(cfg.randomization)},
+    }
+    for name, r in ranges.items():
+        if len(r) != 2:
+            raise ValueError(f"{name} must be a (min, max) pair, got {r}")
+        if r[0] > r[1]:
+            raise ValueError(f"{name} has min {r[0]} > max {r[1]}")
+    if cfg.period_range[0] <= 0:
+        raise ValueError("gait periods must be positive")
+    if cfg.history_len < 1 or cfg.episode_length_s <= 0:
+        raise ValueError("history_len and episode_length_s must be positive")
+    unknown = [n for n, _ in cfg.rewards.weights if n not in REWARD_TERMS]
+    if unknown:
+        raise ValueError(f"unknown reward term(s) {unknown}; known: {REWARD_TERMS}")
+    if len(cfg.push.scheduled_velocity_m_s) != 3:
+        raise ValueError("push.scheduled_velocity_m_s must have 3 components (world x, y, z)")
+    return cfg

@@ -1,0 +1,442 @@
+"""The MJX hopping environment on the serial template, with the paper's torque-mapped PD.
+
+One environment's ``reset(key)`` and ``step(state, action)`` are pure functions over
+:class:`EnvState` (jit and vmap them). Inside one 50 Hz step, at every physics substep (the PD
+rate): q^P, q̇^P from the serial state through :mod:`omega.kin`, the PD in parallel space on the
+desired motor angles, the AK60-6 envelope on τ^P, then τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P into the template
+joints. The policy never sees serial quantities.
+
+Frames: world z up. "Yaw frame" = the world frame rotated by the base yaw (velocities, commands).
+Observation o_t (17): motor angles q^P (3) [rad], base roll/pitch/yaw (3) [rad], base angular
+velocity in the body frame (3) [rad/s], cos φ, sin φ, command v_x, v_y in the yaw frame [m/s],
+gait period T [s], previous motor targets a_{t−1} (3) [rad].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from omega.kin import ParallelLeg, PDGains, parallel_to_serial_torque, serial_fk, torque_map
+from omega.kin.geometry import DEFAULT_LEG
+from omega.kin.parallel import fk
+from omega.kin.serial import serial_ik
+from omega.physics import robot as rb
+from omega.physics.config import EnvConfig, validate
+from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
+from omega.physics.terrain import build_heightfield, height_at
+
+OBS_SIZE = 17
+PRIVILEGED_SIZE = 26
+ESTIMATOR_TARGET_SIZE = 4
+ACTION_SIZE = 3
+CONTACT_TOLERANCE_M = 0.002  # chosen: foot counts as touching within 2 mm of the ground
+
+
+@struct.dataclass
+class EpisodeParams:
+    """Everything sampled once per episode (domain randomization, command, terrain tile, push)."""
+
+    body_mass: jnp.ndarray
+    body_ipos: jnp.ndarray
+    geom_friction: jnp.ndarray
+    motor_strength: jnp.ndarray  # (3,)
+    kp: jnp.ndarray  # (3,) [N·m/rad]
+    kd: jnp.ndarray  # (3,) [N·m·s/rad]
+    latency: jnp.ndarray  # () int, PD periods
+    noise_scale: jnp.ndarray  # ()
+    leg: ParallelLeg
+    command: jnp.ndarray  # (2,) [m/s] yaw frame
+    period: jnp.ndarray  # () [s]
+    origin: jnp.ndarray  # (3,) start point on the terrain, world [m]
+    friction_value: jnp.ndarray  # () sampled friction (privileged)
+    mass_scale: jnp.ndarray  # () base mass scale (privileged)
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment. ``obs``, ``reward``, ``done``, ``metrics``, ``info`` follow the
+    brax convention; the rest is internal."""
+
+    data: mjx.Data
+    obs: dict
+    reward: jnp.ndarray
+    done: jnp.ndarray
+    metrics: dict
+    info: dict
+    params: EpisodeParams
+    step_count: jnp.ndarray
+    prev_target: jnp.ndarray  # (3,) motor targets of the previous step [rad]
+    history: jnp.ndarray  # (H, 17) observations, newest last
+    rng: jnp.ndarray
+
+
+def _quat_to_mat(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _quat_to_rpy(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw])
+
+
+def _rpy_to_quat(roll, pitch, yaw):
+    cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
+    cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
+    cy, sy = jnp.cos(yaw / 2), jnp.sin(yaw / 2)
+    return jnp.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def _uniform(key, rng, shape=()):
+    lo, hi = rng
+    return jax.random.uniform(key, shape, minval=lo, maxval=hi)
+
+
+class HopperEnv:
+    """The serial-template hopping task (see module docstring). Build once; then use the pure
+    functions :meth:`reset` and :meth:`step`."""
+
+    observation_size = OBS_SIZE
+    privileged_size = PRIVILEGED_SIZE
+    estimator_target_size = ESTIMATOR_TARGET_SIZE
+    action_size = ACTION_SIZE
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = validate(config)
+        cfg = self.config
+        self.history_len = cfg.history_len
+        self.hfield = None if cfg.terrain.is_flat else build_heightfield(cfg.terrain)
+        self.mj_model, self.index = build_template_model(cfg.physics_dt, cfg.planar, self.hfield)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mj_model)
+        self._nominal_motor = jnp.full(3, cfg.nominal_motor_rad)
+        self._q_min, self._q_max = DEFAULT_LEG.q_min, DEFAULT_LEG.q_max
+        if self.hfield is not None:
+            self._heights = jnp.asarray(self.hfield.heights, jnp.float32)
+            self._tiles = jnp.asarray(self.hfield.tile_centers.reshape(-1, 3), jnp.float32)
+            types = np.tile(np.arange(len(cfg.terrain.types)), cfg.terrain.levels)
+            self._tile_logits = jnp.asarray(np.log(cfg.terrain.weights[types] + 1e-12), jnp.float32)
+        self._w = {n: float(w) for n, w in cfg.rewards.weights}
+        self._link_bodies = np.array(
+            [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("roll_link", "upper_leg", "lower_leg")]
+        )
+
+    # ------------------------------------------------------------------ terrain and base pose
+
+    def terrain_height(self, xy: jnp.ndarray) -> jnp.ndarray:
+        """Terrain height [m] under world points ``xy`` (..., 2)."""
+        if self.hfield is None:
+            return jnp.zeros(xy.shape[:-1])
+        return height_at(self._heights, self.hfield.half_x, self.hfield.half_y, xy)
+
+    def base_pose(self, qpos, qvel):
+        """Base position (3), rotation matrix (3, 3), linear velocity in world (3) and angular
+        velocity in the body frame (3), in both the 3D and the 2D mode."""
+        idx = self.index
+        if idx.planar:
+            x, z, pitch = qpos[idx.base_qpos[0]], qpos[idx.base_qpos[1]], qpos[idx.base_qpos[2]]
+            pos = jnp.stack([x, 0.0 * x, z])
+            quat = _rpy_to_quat(0.0 * pitch, pitch, 0.0 * pitch)
+            vx, vz, wy = qvel[idx.base_qvel[0]], qvel[idx.base_qvel[1]], qvel[idx.base_qvel[2]]
+            lin = jnp.stack([vx, 0.0 * vx, vz])
+            ang = jnp.stack([0.0 * wy, wy, 0.0 * wy])
+        else:
+            pos, quat = qpos[idx.base_qpos[:3]], qpos[idx.base_qpos[3:7]]
+            lin, ang = qvel[idx.base_qvel[:3]], qvel[idx.base_qvel[3:6]]
+        return pos, quat, lin, ang
+
+    def serial_state(self, qpos, qvel):
+        """Template joints q^S = [roll, pitch, length] and their rates."""
+        qs = qpos[self.index.leg_qpos] + jnp.array([0.0, 0.0, NOMINAL_LENGTH_M])
+        return qs, qvel[self.index.leg_qvel]
+
+    # ------------------------------------------------------------------ sampling
+
+    def _sample_params(self, key) -> EpisodeParams:
+        cfg, rz = self.config, self.config.randomization
+        ks = jax.random.split(key, 14)
+        m = self.mjx_model
+        mass = m.body_mass
+        base = self.index.base_body
+        mass_scale = _uniform(ks[0], rz.base_mass_scale)
+        mass = mass.at[base].multiply(mass_scale)
+        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], rz.link_mass_scale, (3,)))
+        ipos = m.body_ipos.at[base].add(_uniform(ks[2], rz.com_offset_m, (3,)))
+        fr = _uniform(ks[3], rz.friction)
+        friction = m.geom_friction.at[self.index.foot_geom, 0].set(fr)
+        leg_scale = _uniform(ks[4], rz.leg_length_scale, (2,))
+        leg = ParallelLeg(r=DEFAULT_LEG.r, D=DEFAULT_LEG.D * leg_scale[0], d=DEFAULT_LEG.d * leg_scale[1],
+                          q_min=DEFAULT_LEG.q_min, q_max=DEFAULT_LEG.q_max)
+        vy_range = (0.0, 0.0) if cfg.planar else cfg.cmd_vy_range
+        command = jnp.stack([_uniform(ks[5], cfg.cmd_vx_range), _uniform(ks[6], vy_range)])
+        if self.hfield is None:
+            origin = jnp.zeros(3)
+        else:
+            tile = jax.random.categorical(ks[7], self._tile_logits)
+            origin = self._tiles[tile]
+        return EpisodeParams(
+            body_mass=mass, body_ipos=ipos, geom_friction=friction,
+            motor_strength=_uniform(ks[8], rz.motor_strength, (3,)),
+            kp=cfg.kp * _uniform(ks[9], rz.kp_scale, (3,)),
+            kd=cfg.kd * _uniform(ks[10], rz.kd_scale, (3,)),
+            latency=jax.random.randint(ks[11], (), rz.latency_substeps[0], rz.latency_substeps[1] + 1),
+            noise_scale=_uniform(ks[12], rz.obs_noise_scale),
+            leg=leg, command=command, period=_uniform(ks[13], cfg.period_range), origin=origin,
+            friction_value=fr, mass_scale=mass_scale,
+        )
+
+    def with_command(self, state: EnvState, command, period) -> EnvState:
+        """Override the episode's command (2,) [m/s] and gait period [s] (evaluation)."""
+        params = state.params.replace(command=jnp.asarray(command, jnp.float32), period=jnp.asarray(period, jnp.float32))
+        return state.replace(params=params)
+
+    # ------------------------------------------------------------------ reset / step
+
+    def reset(self, key: jnp.ndarray) -> EnvState:
+        """Start an episode: new randomized parameters, command, terrain tile; the robot just above
+        the ground with its motors at the nominal pose."""
+        cfg = self.config
+        k_par, k_pose, k_obs, k_next = jax.random.split(key, 4)
+        params = self._sample_params(k_par)
+        kp = jax.random.split(k_pose, 3)
+        tilt = cfg.init_tilt_rad
+        roll = jax.random.uniform(kp[0], (), minval=-tilt, maxval=tilt)
+        pitch = jax.random.uniform(kp[1], (), minval=-tilt, maxval=tilt)
+        yaw = jax.random.uniform(kp[2], (), minval=-math.pi, maxval=math.pi)
+        foot = fk(self._nominal_motor, params.leg)
+        qs = serial_ik(foot)
+        depth = -foot[2]
+        z = params.origin[2] + depth + rb.FOOT_RADIUS_M + cfg.init_height_m
+        qpos = self._data0.qpos
+        idx = self.index
+        if idx.planar:
+            qpos = qpos.at[idx.base_qpos].set(jnp.stack([params.origin[0], z, pitch]))
+        else:
+            qpos = qpos.at[idx.base_qpos[:3]].set(jnp.stack([params.origin[0], params.origin[1], z]))
+            qpos = qpos.at[idx.base_qpos[3:7]].set(_rpy_to_quat(roll, pitch, yaw))
+        qpos = qpos.at[idx.leg_qpos].set(qs - jnp.array([0.0, 0.0, NOMINAL_LENGTH_M]))
+        data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
+        prev_target = self._nominal_motor
+        zeros3 = jnp.zeros(3)
+        obs_t, priv, target, extras = self._observe(data, params, jnp.int32(0), prev_target, zeros3, zeros3, k_obs)
+        history = jnp.tile(obs_t[None], (cfg.history_len, 1))
+        obs = self._obs_dict(obs_t, history, priv, target)
+        zero = jnp.float32(0.0)
+        metrics = {n: zero for n, _ in cfg.rewards.weights}
+        metrics.update({k: zero for k in ("speed_error", "contact", "clearance", "leg_invalid", "pushed")})
+        info = {"truncation": zero, "failure": zero, "nonfinite": zero, "final_obs": obs, **extras}
+        return EnvState(
+            data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info, params=params,
+            step_count=jnp.int32(0), prev_target=prev_target, history=history, rng=k_next,
+        )
+
+    def _obs_dict(self, obs_t, history, priv, target):
+        return {
+            "state": obs_t,
+            "history": history,
+            "privileged_state": jnp.concatenate([obs_t, priv]),
+            "estimator_target": target,
+        }
+
+    def _observe(self, data, params, step_count, prev_target, tau_p, push_vel, key):
+        """Observation, privileged state, estimator target and diagnostics (info extras)."""
+        cfg = self.config
+        pos, quat, lin_w, ang_b = self.base_pose(data.qpos, data.qvel)
+        rot = _quat_to_mat(quat)
+        rpy = _quat_to_rpy(quat)
+        qs, qds = self.serial_state(data.qpos, data.qvel)
+        _, _, pst = torque_map(qs, qds, prev_target, PDGains(params.kp, params.kd), params.leg)
+        cy, sy = jnp.cos(rpy[2]), jnp.sin(rpy[2])
+        yaw_rot = jnp.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → yaw frame
+        lin_yaw = yaw_rot @ lin_w
+        foot_leg = serial_fk(qs)
+        foot_w = pos + rot @ foot_leg
+        ground_foot = self.terrain_height(foot_w[None, :2])[0]
+        clearance = foot_w[2] - rb.FOOT_RADIUS_M - ground_foot
+        contact = (clearance < CONTACT_TOLERANCE_M).astype(jnp.float32)
+        base_height = pos[2] - self.terrain_height(pos[None, :2])[0]
+        t = step_count.astype(jnp.float32) * cfg.control_dt
+        phase = -2.0 * math.pi + 4.0 * math.pi * jnp.mod(t / params.period, 1.0)
+        n = cfg.noise
+        kq, kr, kw = jax.random.split(key, 3)
+        s = params.noise_scale
+        q_meas = pst.q + s * n.motor_pos_rad * jax.random.normal(kq, (3,))
+        rpy_meas = rpy + s * n.rpy_rad * jax.random.normal(kr, (3,))
+        ang_meas = ang_b + s * n.ang_vel_rad_s * jax.random.normal(kw, (3,))
+        obs_t = jnp.concatenate(
+            [q_meas, rpy_meas, ang_meas, jnp.stack([jnp.cos(phase), jnp.sin(phase)]), params.command,
+             params.period[None], prev_target]
+        )
+        priv = jnp.concatenate(
+            [lin_yaw, base_height[None], contact[None], foot_leg, pst.q, tau_p, push_vel,
+             jnp.stack([params.mass_scale, params.friction_value, params.latency.astype(jnp.float32)]),
+             params.motor_strength, params.kp / cfg.kp]
+        )
+        target = jnp.concatenate([lin_yaw, contact[None]])
+        extras = {
+            "base_pos": pos, "base_rpy": rpy, "base_lin_vel": lin_yaw, "base_lin_vel_world": lin_w,
+            "base_ang_vel": ang_b, "base_height": base_height, "foot_clearance": clearance,
+            "contact": contact, "phase": phase, "q_serial": qs, "q_parallel": pst.q,
+            "tau_parallel": tau_p, "leg_valid": pst.valid.astype(jnp.float32),
+        }
+        return obs_t, priv, target, extras
+
+    def motor_targets(self, action: jnp.ndarray) -> jnp.ndarray:
+        """Raw policy action (3,) → desired motor angles [rad]: nominal + scale·action, clipped to
+        the motor range."""
+        if action.shape[-1:] != (ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({ACTION_SIZE},) (desired motor offsets), got {action.shape}")
+        a = self._nominal_motor + self.config.action_scale_rad * action
+        return jnp.clip(a, self._q_min, self._q_max)
+
+    @staticmethod
+    def leg_torques(qs, qds, target, params: EpisodeParams):
+        """The control path of one PD period: q^P, q̇^P from the template state, the PD in
+        parallel space, the AK60-6 envelope on τ^P, then τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P.
+
+        Returns ``(tau_s, tau_p, parallel_state)``."""
+        _, tau_p, pst = torque_map(qs, qds, target, PDGains(params.kp, params.kd), params.leg)
+        tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
+        return parallel_to_serial_torque(tau_p, pst), tau_p, pst
+
+    def physics(self, data, params: EpisodeParams, target, prev_target):
+        """Run the PD substeps of one control step. Returns (data, mean |τ^P|² terms, last τ^P,
+        all-substeps leg-valid flag)."""
+        cfg = self.config
+        m = self.mjx_model.replace(body_mass=params.body_mass, body_ipos=params.body_ipos,
+                                   geom_friction=params.geom_friction)
+        leg_qvel = self.index.leg_qvel
+
+        def substep(d, i):
+            qs, qds = self.serial_state(d.qpos, d.qvel)
+            a = jnp.where(i < params.latency, prev_target, target)
+            tau_s, tau_p, pst = self.leg_torques(qs, qds, a, params)
+            d = d.replace(qfrc_applied=jnp.zeros_like(d.qfrc_applied).at[leg_qvel].set(tau_s))
+            d = mjx.step(m, d)
+            return d, (tau_p, pst.valid)
+
+        data, (taus, valid) = jax.lax.scan(substep, data, jnp.arange(cfg.n_substeps))
+        return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(valid)
+
+    def _push(self, data, state: EnvState, key):
+        cfg, pc = self.config, self.config.push
+        t_step = state.step_count
+        dv = jnp.zeros(3)
+        if pc.random_interval_s > 0:
+            k1, k2 = jax.random.split(key)
+            hit = jax.random.uniform(k1) < cfg.control_dt / pc.random_interval_s
+            kick = jax.random.uniform(k2, (3,), minval=-pc.random_max_m_s, maxval=pc.random_max_m_s)
+            dv = dv + jnp.where(hit, kick * jnp.array([1.0, 1.0, 0.0]), 0.0)
+        if pc.scheduled_time_s >= 0:
+            at = jnp.int32(round(pc.scheduled_time_s / cfg.control_dt))
+            dv = dv + jnp.where(t_step == at, jnp.asarray(pc.scheduled_velocity_m_s, jnp.float32), 0.0)
+        if self.index.planar:
+            dv = dv * jnp.array([1.0, 0.0, 1.0])
+            qvel = data.qvel.at[self.index.base_qvel[0]].add(dv[0]).at[self.index.base_qvel[1]].add(dv[2])
+        else:
+            qvel = data.qvel.at[self.index.base_qvel[:3]].add(dv)
+        return data.replace(qvel=qvel), dv
+
+    def step_no_reset(self, state: EnvState, action: jnp.ndarray) -> EnvState:
+        """One 50 Hz control step without the automatic reset (brax wrappers do their own)."""
+        cfg, rw = self.config, self.config.rewards
+        k_push, k_obs, k_next = jax.random.split(state.rng, 3)
+        target = self.motor_targets(action)
+        data, pushed = self._push(state.data, state, k_push)
+        data, tau_sq, tau_last, leg_valid = self.physics(data, state.params, target, state.prev_target)
+        step_count = state.step_count + 1
+        obs_t, priv, est_target, ex = self._observe(data, state.params, step_count, target, tau_last, pushed, k_obs)
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)) & jnp.all(jnp.isfinite(obs_t))
+
+        # ---- reward terms (unweighted)
+        stance = (ex["phase"] < 0).astype(jnp.float32)
+        swing = 1.0 - stance
+        speed_err2 = jnp.sum((ex["base_lin_vel"][:2] - state.params.command) ** 2)
+        rpy = ex["base_rpy"]
+        qp = ex["q_parallel"]
+        margin = rw.soft_limit_margin_rad
+        limit_violation = jnp.sum(jax.nn.relu(self._q_min + margin - qp) + jax.nn.relu(qp - (self._q_max - margin)))
+        tilt = jnp.arccos(jnp.clip(jnp.cos(rpy[0]) * jnp.cos(rpy[1]), -1.0, 1.0))
+        failure = (tilt > cfg.max_tilt_rad) | (ex["base_height"] < cfg.min_base_height_m) | (~leg_valid) | (~finite)
+        failure_f = failure.astype(jnp.float32)
+        terms = {
+            "tracking_lin_vel": jnp.exp(-speed_err2 / rw.tracking_sigma**2),
+            "tracking_yaw_rate": jnp.exp(-(ex["base_ang_vel"][2] ** 2) / rw.yaw_rate_sigma**2),
+            "stance_contact": stance * ex["contact"],
+            "swing_no_contact": swing * (1.0 - ex["contact"]),
+            "swing_clearance": swing * jnp.clip(ex["foot_clearance"], 0.0, rw.clearance_target_m) / rw.clearance_target_m,
+            "orientation": rpy[0] ** 2 + rpy[1] ** 2,
+            "base_height": stance * (ex["base_height"] - rw.base_height_target_m) ** 2,
+            "ang_vel_xy": jnp.sum(ex["base_ang_vel"][:2] ** 2),
+            "lin_vel_z": ex["base_lin_vel"][2] ** 2,
+            "torque": tau_sq,
+            "action_rate": jnp.sum((target - state.prev_target) ** 2),
+            "joint_limit": limit_violation,
+            "termination": failure_f,
+            "alive": jnp.float32(1.0),
+        }
+        contrib = {
+            n: self._w[n] * (v if n == "termination" else v * cfg.control_dt) for n, v in terms.items() if n in self._w
+        }
+        reward = sum(contrib.values())
+        reward = jnp.where(finite & jnp.isfinite(reward), reward, 0.0)
+        timeout = step_count >= cfg.episode_steps
+        done = (failure | timeout).astype(jnp.float32)
+        truncation = (timeout & ~failure).astype(jnp.float32)
+        obs_t = jnp.where(finite, obs_t, 0.0)
+        priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)
+        history = jnp.concatenate([state.history[1:], obs_t[None]], axis=0)
+        obs = self._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
+        metrics = {n: jnp.where(finite, v, 0.0) for n, v in contrib.items()}
+        metrics.update(
+            speed_error=jnp.sqrt(speed_err2), contact=ex["contact"], clearance=ex["foot_clearance"],
+            leg_invalid=1.0 - leg_valid.astype(jnp.float32), pushed=(jnp.sum(jnp.abs(pushed)) > 0).astype(jnp.float32),
+        )
+        metrics = {k: jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in metrics.items()}
+        ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
+        info = {"truncation": truncation, "failure": failure_f, "nonfinite": 1.0 - finite.astype(jnp.float32),
+                "final_obs": obs, **ex}
+        return state.replace(
+            data=data, obs=obs, reward=reward.astype(jnp.float32), done=done, metrics=metrics, info=info,
+            step_count=step_count, prev_target=target, history=history, rng=k_next,
+        )
+
+    def step(self, state: EnvState, action: jnp.ndarray) -> EnvState:
+        """One control step with automatic reset: when the episode ends (failure or timeout), the
+        returned state holds the new episode's first observation; ``info['final_obs']`` keeps the
+        last observation of the ended episode (for bootstrapping on timeouts)."""
+        nxt = self.step_no_reset(state, action)
+        fresh = self.reset(nxt.rng)
+        done = nxt.done > 0
+        keep = dict(obs=fresh.obs, data=fresh.data, params=fresh.params, step_count=fresh.step_count,
+                    prev_target=fresh.prev_target, history=fresh.history)
+        sel = {k: jax.tree.map(lambda a, b: jnp.where(done, a, b), v, getattr(nxt, k)) for k, v in keep.items()}
+        info = dict(nxt.info)
+        info.update({k: jnp.where(done, fresh.info[k], nxt.info[k]) for k in nxt.info if k not in
+                     ("truncation", "failure", "nonfinite", "final_obs")})
+        return nxt.replace(info=info, rng=jax.random.fold_in(nxt.rng, 1), **sel)
