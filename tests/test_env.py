@@ -1,0 +1,237 @@
+"""The MJX hopping environment: physics sanity, the control path, rewards, phase, randomization,
+terrain, pushes, 2D mode and configuration errors. One env per module; jitted functions compiled
+once and reused (module-scoped fixtures)."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from omega.kin import fk, jacobian, serial_fk, serial_jacobian
+from omega.physics import robot as rb
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig
+from omega.physics.env import HopperEnv
+from omega.physics.terrain import TerrainConfig, build_heightfield
+from omega.physics.template_model import build_template_model
+
+
+@pytest.fixture(scope="module")
+def env():
+    return HopperEnv(EnvConfig(push=PushConfig(random_interval_s=0.0, scheduled_time_s=0.1, scheduled_velocity_m_s=(0.4, 0.0, 0.0))))
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    return jax.jit(env.reset), jax.jit(env.step_no_reset), jax.jit(env.step)
+
+
+def lifted(env, state, height=5.0):
+    """The same state with the base moved high into the air (free fall: no ground loads)."""
+    qpos = state.data.qpos.at[env.index.base_qpos[2]].add(height)
+    return state.replace(data=state.data.replace(qpos=qpos))
+
+
+def test_total_mass(env):
+    assert abs(float(np.sum(env.mj_model.body_mass)) - 2.73) < 1e-6
+
+
+def test_drop_settles_without_nan(env, fns):
+    """A 5 cm drop with zero action: it lands, the bounce dies out without NaN and with little
+    penetration; then, on a point foot with no balance control, it tips over, flagged as a failure."""
+    reset, step_nr, _ = fns
+    s = reset(jax.random.PRNGKey(0))
+    s = s.replace(step_count=jnp.int32(10))  # past the scheduled push step
+    log = []
+    for _ in range(100):  # 2 s
+        s = step_nr(s, jnp.zeros(3))
+        assert float(s.info["nonfinite"]) == 0.0
+        assert np.all(np.isfinite(np.asarray(s.data.qpos)))
+        log.append((float(s.info["base_height"]), float(s.info["base_lin_vel_world"][2]),
+                    float(s.info["foot_clearance"]), float(s.info["failure"])))
+    h, vz, clear, fail = map(np.array, zip(*log))
+    settled = slice(15, 25)  # 0.3–0.5 s after the drop
+    assert np.all(np.abs(vz[settled]) < 0.3) and np.all((h[settled] > 0.36) & (h[settled] < 0.43))
+    first_fail = int(np.argmax(fail > 0)) if fail.any() else len(fail)
+    assert first_fail > 20  # stands for a while
+    assert np.all(clear[:first_fail] > -0.008)  # contact penetration stays small
+    assert fail.any()  # and the uncontrolled monopod falls, which is detected
+
+
+def test_pd_in_parallel_space_holds_foot_position(env, fns):
+    _, step_nr, _ = fns
+    s = lifted(env, fns[0](jax.random.PRNGKey(1))).replace(step_count=jnp.int32(10))
+    raw = jnp.array([0.4, -0.2, 0.6])
+    for _ in range(40):  # 0.8 s of free fall: only the PD acts on the leg
+        s = step_nr(s, raw)
+    target = env.motor_targets(raw)
+    foot_sim = np.asarray(serial_fk(s.info["q_serial"]))
+    foot_ref = np.asarray(fk(target, s.params.leg))
+    np.testing.assert_allclose(foot_sim, foot_ref, atol=3e-3)
+
+
+def test_foot_force_of_template_torque_equals_parallel(env, fns):
+    s = fns[0](jax.random.PRNGKey(2))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        qs = jnp.asarray([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.32, 0.5)])
+        qds = jnp.asarray(rng.normal(size=3))
+        a = jnp.asarray(rng.uniform(-0.5, 1.2, size=3))
+        tau_s, tau_p, pst = env.leg_torques(qs, qds, a, s.params)
+        # the motor envelope holds
+        assert np.all(np.abs(np.asarray(tau_p)) <= np.asarray(rb.motor_torque_limit(pst.qd, s.params.motor_strength)) + 1e-5)
+        # F from τ^S through the serial Jacobian equals F from τ^P through J^P = (∂IK/∂x)⁻¹
+        jp = jacobian(pst.q, s.params.leg)
+        f_p = np.linalg.solve(np.asarray(jp, np.float64).T, np.asarray(tau_p, np.float64))
+        f_s = np.linalg.solve(np.asarray(serial_jacobian(qs), np.float64).T, np.asarray(tau_s, np.float64))
+        np.testing.assert_allclose(f_s, f_p, rtol=2e-3, atol=2e-3)
+
+
+def test_phase_schedule_in_observation(env, fns):
+    reset, step_nr, _ = fns
+    s = reset(jax.random.PRNGKey(3))
+    period = float(s.params.period)
+    for k in range(1, 30):
+        s = step_nr(s, jnp.zeros(3))
+        t = k * 0.02
+        phi = -2 * math.pi + 4 * math.pi * ((t / period) % 1.0)
+        np.testing.assert_allclose(np.asarray(s.obs["state"][9:11]), [math.cos(phi), math.sin(phi)], atol=2e-4)
+        assert (float(s.info["phase"]) < 0) == (((t / period) % 1.0) < 0.5)
+    # the rest of the observation layout: command, period, previous target
+    np.testing.assert_allclose(np.asarray(s.obs["state"][11:13]), np.asarray(s.params.command), atol=1e-6)
+    assert abs(float(s.obs["state"][13]) - period) < 1e-6
+    np.testing.assert_allclose(np.asarray(s.obs["state"][14:17]), np.asarray(env.motor_targets(jnp.zeros(3))), atol=1e-6)
+    assert s.obs["history"].shape == (5, 17)
+    np.testing.assert_allclose(np.asarray(s.obs["history"][-1]), np.asarray(s.obs["state"]))
+
+
+def test_reward_term_signs(env, fns):
+    reset, step_nr, _ = fns
+    base = reset(jax.random.PRNGKey(4)).replace(step_count=jnp.int32(10))
+    base = base.replace(params=base.params.replace(command=jnp.array([0.3, 0.0])))
+    # orientation: a 20° roll is penalised more than upright
+    up = step_nr(base, jnp.zeros(3))
+    q = base.data.qpos.at[env.index.base_qpos[3:7]].set(jnp.array([math.cos(0.175), math.sin(0.175), 0.0, 0.0]))
+    tilted = step_nr(base.replace(data=base.data.replace(qpos=q)), jnp.zeros(3))
+    assert float(tilted.metrics["orientation"]) < float(up.metrics["orientation"]) <= 0.0
+    # tracking: moving at the commanded velocity scores higher than standing still
+    yaw = float(up.info["base_rpy"][2])
+    v_world = jnp.array([0.3 * math.cos(yaw), 0.3 * math.sin(yaw), 0.0])
+    moving = base.replace(data=base.data.replace(qvel=base.data.qvel.at[env.index.base_qvel[:3]].set(v_world)))
+    assert float(step_nr(moving, jnp.zeros(3)).metrics["tracking_lin_vel"]) > float(up.metrics["tracking_lin_vel"]) > 0
+    # phase schedule: contact rewarded in stance, absence of contact in swing (lifted = no contact)
+    settled = base
+    for _ in range(30):
+        settled = step_nr(settled, jnp.zeros(3))
+    p = float(settled.params.period)
+    stance_k = int(0.1 * p / 0.02) + 1000 * 0  # early in a period: stance
+    st = step_nr(settled.replace(step_count=jnp.int32(round(3 * p / 0.02))), jnp.zeros(3))
+    assert float(st.info["phase"]) < 0 and float(st.info["contact"]) == 1.0
+    assert float(st.metrics["stance_contact"]) > 0 and float(st.metrics["swing_no_contact"]) == 0
+    sw = step_nr(lifted(env, settled).replace(step_count=jnp.int32(round(3.6 * p / 0.02))), jnp.zeros(3))
+    assert float(sw.info["phase"]) > 0 and float(sw.info["contact"]) == 0.0
+    assert float(sw.metrics["swing_no_contact"]) > 0 and float(sw.metrics["swing_clearance"]) > 0
+    assert float(sw.metrics["stance_contact"]) == 0
+    # torque and action rate are penalties
+    jumpy = step_nr(settled, jnp.array([1.0, -1.0, 1.0]))
+    assert float(jumpy.metrics["action_rate"]) < 0 and float(jumpy.metrics["torque"]) < float(st.metrics["torque"]) <= 0
+    # a fall is a failure with the termination penalty, not a timeout
+    q = base.data.qpos.at[env.index.base_qpos[3:7]].set(jnp.array([math.cos(0.5), math.sin(0.5), 0.0, 0.0]))
+    fell = step_nr(base.replace(data=base.data.replace(qpos=q)), jnp.zeros(3))
+    assert float(fell.done) == 1.0 and float(fell.info["failure"]) == 1.0 and float(fell.info["truncation"]) == 0.0
+    assert float(fell.metrics["termination"]) < 0
+    # a timeout is a truncation
+    late = step_nr(settled.replace(step_count=jnp.int32(env.config.episode_steps - 1)), jnp.zeros(3))
+    assert float(late.done) == 1.0 and float(late.info["truncation"]) == 1.0 and float(late.info["failure"]) == 0.0
+
+
+def test_randomization_changes_between_episodes(env, fns):
+    reset = fns[0]
+    a, b = reset(jax.random.PRNGKey(10)), reset(jax.random.PRNGKey(11))
+    for f in ("body_mass", "kp", "kd", "motor_strength", "command", "period", "friction_value"):
+        assert not np.allclose(np.asarray(getattr(a.params, f)), np.asarray(getattr(b.params, f))), f
+    base_mass = np.asarray(a.params.body_mass)[env.index.base_body]
+    assert 0.85 * rb.BASE_MASS_KG - 1e-6 <= base_mass <= 1.15 * rb.BASE_MASS_KG + 1e-6
+    # auto-reset draws a new episode: force a failure and compare parameters
+    step = fns[2]
+    q = a.data.qpos.at[env.index.base_qpos[3:7]].set(jnp.array([math.cos(0.5), math.sin(0.5), 0.0, 0.0]))
+    after = step(a.replace(data=a.data.replace(qpos=q)), jnp.zeros(3))
+    assert float(after.done) == 1.0 and int(after.step_count) == 0
+    assert not np.allclose(np.asarray(after.params.kp), np.asarray(a.params.kp))
+    np.testing.assert_allclose(np.asarray(after.info["final_obs"]["state"][3]), 1.0, atol=0.1)  # the fallen roll
+    assert abs(float(after.obs["state"][3])) < 0.1  # the fresh episode is upright
+
+
+def test_push_changes_base_velocity(env, fns):
+    reset, step_nr, _ = fns
+    s = lifted(env, reset(jax.random.PRNGKey(5)))
+    at = round(0.1 / 0.02)
+    pushed = step_nr(s.replace(step_count=jnp.int32(at)), jnp.zeros(3))
+    plain = step_nr(s.replace(step_count=jnp.int32(at + 1)), jnp.zeros(3))
+    dv = np.asarray(pushed.info["base_lin_vel_world"]) - np.asarray(plain.info["base_lin_vel_world"])
+    np.testing.assert_allclose(dv, [0.4, 0.0, 0.0], atol=2e-3)
+    assert float(pushed.metrics["pushed"]) == 1.0 and float(plain.metrics["pushed"]) == 0.0
+
+
+def test_nonfinite_state_is_flagged_and_reset(env, fns):
+    s = fns[0](jax.random.PRNGKey(6))
+    bad = s.replace(data=s.data.replace(qvel=s.data.qvel.at[0].set(jnp.nan)))
+    out = fns[2](bad, jnp.zeros(3))
+    assert float(out.info["nonfinite"]) == 1.0 and float(out.done) == 1.0
+    assert float(out.reward) == 0.0
+    assert np.all(np.isfinite(np.asarray(out.obs["state"]))) and np.all(np.isfinite(np.asarray(out.data.qvel)))
+
+
+def test_bad_configuration_is_rejected(env):
+    with pytest.raises(ValueError, match="unknown terrain"):
+        TerrainConfig(types=("lava",))
+    with pytest.raises(ValueError, match="min 0.5 > max 0.3"):
+        HopperEnv(EnvConfig(cmd_vx_range=(0.5, 0.3)))
+    with pytest.raises(ValueError, match="randomization.friction"):
+        HopperEnv(EnvConfig(randomization=dataclasses.replace(RandomizationConfig(), friction=(1.0, 0.2))))
+    with pytest.raises(ValueError, match="multiple of policy_hz"):
+        HopperEnv(EnvConfig(pd_hz=130.0))
+    with pytest.raises(ValueError, match="action must have shape"):
+        env.motor_targets(jnp.zeros(2))
+
+
+def test_terrain_height_matches_mujoco_heightfield():
+    cfg = TerrainConfig(types=("flat", "slope", "rough_slope", "stairs"), levels=2, tile_size_m=2.0, resolution_m=0.05)
+    hf = build_heightfield(cfg)
+    model, _ = build_template_model(0.005, hfield=hf)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    env_like = HopperEnv.__new__(HopperEnv)  # only the terrain lookup is needed
+    env_like.hfield = hf
+    env_like._heights = jnp.asarray(hf.heights, jnp.float32)
+    rng = np.random.default_rng(0)
+    xy = np.stack([rng.uniform(-hf.half_x + 0.1, hf.half_x - 0.1, 300), rng.uniform(-hf.half_y + 0.1, hf.half_y - 0.1, 300)], 1)
+    ours = np.asarray(env_like.terrain_height(jnp.asarray(xy)))
+    geomid = np.zeros(1, np.int32)
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    group = np.zeros(6, np.uint8)
+    for (x, y), h in zip(xy, ours):
+        dist = mujoco.mj_ray(model, data, np.array([x, y, 5.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
+        assert geomid[0] == floor
+        assert abs((5.0 - dist) - h) < 1e-3, (x, y, 5.0 - dist, h)
+    # 10° slopes are reachable
+    steep = build_heightfield(TerrainConfig(types=("slope",), slope_deg=(10.0, 10.0), levels=1))
+    grad = np.diff(steep.heights[0]) / 0.05
+    np.testing.assert_allclose(grad[5:-5], math.tan(math.radians(10.0)), rtol=1e-6)
+
+
+def test_planar_mode_keeps_body_in_plane():
+    env2 = HopperEnv(EnvConfig(planar=True, episode_length_s=2.0))
+    reset, step = jax.jit(env2.reset), jax.jit(env2.step)
+    s = reset(jax.random.PRNGKey(7))
+    assert float(s.params.command[1]) == 0.0
+    rng = np.random.default_rng(1)
+    s = s.replace(data=s.data.replace(qvel=s.data.qvel.at[env2.index.base_qvel[0]].set(0.5)))
+    for _ in range(60):
+        s = step(s, jnp.asarray(rng.uniform(-1, 1, 3), jnp.float32))
+        pos, rpy = np.asarray(s.info["base_pos"]), np.asarray(s.info["base_rpy"])
+        assert abs(pos[1]) < 1e-9 and abs(rpy[0]) < 1e-6 and abs(rpy[2]) < 1e-6
+    assert env2.mj_model.nq == 6
