@@ -9,9 +9,10 @@ from omega.agents.gae import compute_gae
 GAMMA, LAM = 0.97, 0.9
 
 
-def gae_reference(rewards, values, next_values, dones, truncs, gamma, lam):
-    """Textbook per-env backward loop over time."""
+def gae_reference(rewards, values, next_values, dones, truncs, gamma, lam, valid=None):
+    """Textbook per-env backward loop over time (invalid steps: advantage 0, trace cut)."""
     T, N = rewards.shape
+    valid = np.ones((T, N)) if valid is None else valid
     adv = np.zeros((T, N))
     for n in range(N):
         running = 0.0
@@ -24,13 +25,15 @@ def gae_reference(rewards, values, next_values, dones, truncs, gamma, lam):
             if dones[t, n]:                            # episode boundary: cut the trace
                 running = 0.0
             running = delta + gamma * lam * running
+            if not valid[t, n]:
+                running = 0.0
             adv[t, n] = running
     return adv, adv + values
 
 
 @pytest.fixture(scope="module")
 def gae_jit():
-    return jax.jit(lambda *a: compute_gae(*a, gamma=GAMMA, gae_lambda=LAM))
+    return jax.jit(lambda r, v, nv, d, tr, ok=None: compute_gae(r, v, nv, d, tr, GAMMA, LAM, ok))
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -58,3 +61,16 @@ def test_gae_timeout_bootstraps_failure_does_not(gae_jit):
     tr = np.array([[1.0, 0.0]], np.float32)
     adv, _ = gae_jit(r, v, nv, d, tr)
     np.testing.assert_allclose(adv[0], [1.0 + GAMMA * 2.0 - 0.5, 1.0 - 0.5], rtol=1e-6)
+
+
+def test_gae_invalid_steps_cut_the_trace(gae_jit):
+    rng = np.random.default_rng(9)
+    T, N = 16, 8
+    args = [rng.normal(size=(T, N)).astype(np.float32) for _ in range(3)]
+    dones = (rng.random((T, N)) < 0.15).astype(np.float32)
+    truncs = dones * (rng.random((T, N)) < 0.5)
+    valid = (rng.random((T, N)) > 0.1).astype(np.float32)
+    adv, ret = gae_jit(*args, dones, truncs, valid)
+    ref_adv, _ = gae_reference(*args, dones, truncs, GAMMA, LAM, valid)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(adv)[valid == 0] == 0)

@@ -24,34 +24,43 @@ PPO = PPOConfig()
 NETS = make_networks(NET, OBS, PRIV, H, A)
 
 
-def random_batch(key, n=64, valid=None):
-    ks = jax.random.split(key, 12)
-    nrm = lambda k, *s: jax.random.normal(k, s)
+def random_batch(seed, n=64):
+    """A random minibatch (NumPy RNG: nothing to compile)."""
+    rng = np.random.default_rng(seed)
+    nrm = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
     tr = Transition(
-        history=nrm(ks[0], n, H, OBS), state=nrm(ks[1], n, OBS),
-        privileged_state=nrm(ks[2], n, OBS + PRIV), next_state=nrm(ks[3], n, OBS),
+        history=nrm(n, H, OBS), state=nrm(n, OBS), privileged_state=nrm(n, OBS + PRIV),
+        next_state=nrm(n, OBS),
         estimator_target=jnp.concatenate(
-            [nrm(ks[4], n, 3), (jax.random.uniform(ks[5], (n, 1)) < 0.5).astype(jnp.float32)], -1),
-        action=nrm(ks[6], n, A), log_prob=-3.0 + 0.3 * nrm(ks[7], n), mean=0.3 * nrm(ks[8], n, A),
-        log_std=jnp.full((n, A), -0.4), value=nrm(ks[9], n), next_value=nrm(ks[10], n),
-        reward=nrm(ks[11], n), done=jnp.zeros(n), truncation=jnp.zeros(n),
-        valid=jnp.ones(n) if valid is None else valid,
+            [nrm(n, 3), jnp.asarray(rng.random((n, 1)) < 0.5, jnp.float32)], -1),
+        action=nrm(n, A), log_prob=-3.0 + 0.3 * nrm(n), mean=0.3 * nrm(n, A),
+        log_std=jnp.full((n, A), -0.4), value=nrm(n), next_value=nrm(n), reward=nrm(n),
+        done=jnp.zeros(n), truncation=jnp.zeros(n), valid=jnp.ones(n),
         raw_state=jnp.zeros((n, OBS)), raw_privileged_state=jnp.zeros((n, OBS + PRIV)))
-    adv = nrm(jax.random.fold_in(key, 1), n)
-    ret = nrm(jax.random.fold_in(key, 2), n)
-    return Batch(transition=tr, advantage=adv, ret=ret)
+    return Batch(transition=tr, advantage=nrm(n), ret=nrm(n))
+
+
+def _evaluate(params, batch, variant, key, flag):
+    """Everything the tests need from one compiled call per flag."""
+    est = EstimatorConfig(actor_grad_to_encoder=flag)
+    total_grad = jax.grad(lambda p: total_loss(p, NETS, batch, variant, PPO, est, key)[0])(params)
+    ppo_grad = jax.grad(lambda p: ppo_loss(NETS, p, batch, variant, PPO, flag)[0])(params)
+    ppo_l, ppo_aux = ppo_loss(NETS, params, batch, variant, PPO, flag)
+    det = EstimatorConfig(beta=0.0, reconstruction_coef=0.0)  # deterministic terms only
+    tr = batch.transition
+    _, est_aux = estimator_loss(NETS, params, tr.history, tr.next_state, tr.estimator_target,
+                                tr.valid, variant, det, key)
+    return {"total_grad": total_grad, "ppo_grad": ppo_grad, "ppo_loss": ppo_l,
+            "ppo_aux": ppo_aux, "est_aux": est_aux}
 
 
 @pytest.fixture(scope="module")
 def setup():
-    params = init_params(NETS, jax.random.PRNGKey(0))
-    batch = random_batch(jax.random.PRNGKey(1))
-    grad_fns = {}
-    for flag in (False, True):
-        est = EstimatorConfig(actor_grad_to_encoder=flag)
-        grad_fns[flag] = jax.jit(jax.grad(
-            lambda p, b, v, k, est=est: total_loss(p, NETS, b, v, PPO, est, k)[0]))
-    return params, batch, grad_fns
+    params = jax.jit(lambda k: init_params(NETS, k))(jax.random.PRNGKey(0))
+    batch = random_batch(1)
+    fns = {flag: jax.jit(lambda p, b, v, k, flag=flag: _evaluate(p, b, v, k, flag))
+           for flag in (False, True)}
+    return params, batch, fns
 
 
 def _all_zero(tree):
@@ -65,9 +74,9 @@ def _all_nonzero(tree):
 @pytest.mark.parametrize("flag", [False, True])
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_disabled_head_gradient_is_exactly_zero(setup, name, flag):
-    params, batch, grad_fns = setup
+    params, batch, fns = setup
     use_latent, use_estimate = VARIANTS[name]
-    g = grad_fns[flag](params, batch, jnp.asarray(VARIANTS[name]), jax.random.PRNGKey(2))
+    g = fns[flag](params, batch, jnp.asarray(VARIANTS[name]), jax.random.PRNGKey(2))["total_grad"]
     enc = g["encoder"]["params"]
     actor_w = np.asarray(g["actor"]["params"]["trunk"]["dense_0"]["kernel"])
     latent_heads = {"mean": enc["latent_mean"], "logvar": enc["latent_logvar"],
@@ -86,9 +95,8 @@ def test_disabled_head_gradient_is_exactly_zero(setup, name, flag):
 
 @pytest.mark.parametrize("flag", [False, True])
 def test_actor_grad_to_encoder_switch(setup, flag):
-    params, batch, _ = setup
-    v = jnp.asarray(VARIANTS["proposed"])
-    g = jax.grad(lambda p: ppo_loss(NETS, p, batch, v, PPO, flag)[0])(params)
+    params, batch, fns = setup
+    g = fns[flag](params, batch, jnp.asarray(VARIANTS["proposed"]), jax.random.PRNGKey(2))["ppo_grad"]
     assert _all_zero(g["decoder"])
     if flag:
         assert _all_nonzero(g["encoder"]["params"]["latent_mean"])
@@ -100,35 +108,33 @@ def test_actor_grad_to_encoder_switch(setup, flag):
 
 
 def test_invalid_samples_are_excluded(setup):
-    """A sample with weight 0 (a non-finite transition, sanitised) changes neither the loss
-    nor the gradient: equal to the loss on the batch without that sample."""
-    params, batch, grad_fns = setup
+    """A sample with weight 0 (a non-finite transition, sanitised) changes neither the losses
+    nor the gradient: they equal those of the batch without that sample."""
+    params, batch, fns = setup
     n = batch.advantage.shape[0]
     bad = 5
-    valid = jnp.ones(n).at[bad].set(0.0)
     garbage = jax.tree_util.tree_map(lambda x: x.at[bad].set(1e3), batch)
-    garbage = garbage.replace(transition=garbage.transition.replace(valid=valid))
+    garbage = garbage.replace(transition=garbage.transition.replace(
+        valid=jnp.ones(n).at[bad].set(0.0)))
     keep = np.delete(np.arange(n), bad)
     reduced = jax.tree_util.tree_map(lambda x: x[keep], batch)
     v, key = jnp.asarray(VARIANTS["proposed"]), jax.random.PRNGKey(3)
-    # The reparameterisation noise is drawn per sample: give both batches the same noise by
-    # checking the deterministic parts separately and the total gradient for the PPO part.
-    l1, a1 = ppo_loss(NETS, params, garbage, v, PPO, False)
-    l2, a2 = ppo_loss(NETS, params, reduced, v, PPO, False)
-    np.testing.assert_allclose(l1, l2, rtol=1e-5)
+    # Pad the reduced batch back to n with a weight-0 copy of sample 0, so both calls share
+    # one compiled program; that copy is itself excluded.
+    pad = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:1]]), reduced)
+    pad = pad.replace(transition=pad.transition.replace(
+        valid=jnp.ones(n).at[n - 1].set(0.0)))
+    r1, r2 = fns[False](params, garbage, v, key), fns[False](params, pad, v, key)
+    np.testing.assert_allclose(r1["ppo_loss"], r2["ppo_loss"], rtol=1e-5)
     for k in ("policy", "value", "entropy", "kl"):
-        np.testing.assert_allclose(a1[k], a2[k], rtol=1e-5, atol=1e-7)
-    est = EstimatorConfig(beta=0.0, reconstruction_coef=0.0)  # deterministic terms only
-    tr_g, tr_r = garbage.transition, reduced.transition
-    e1 = estimator_loss(NETS, params, tr_g.history, tr_g.next_state, tr_g.estimator_target,
-                        tr_g.valid, v, est, key)[1]
-    e2 = estimator_loss(NETS, params, tr_r.history, tr_r.next_state, tr_r.estimator_target,
-                        tr_r.valid, v, est, key)[1]
+        np.testing.assert_allclose(r1["ppo_aux"][k], r2["ppo_aux"][k], rtol=1e-5, atol=1e-7)
     for k in ("velocity", "contact", "kl_latent"):
-        np.testing.assert_allclose(e1[k], e2[k], rtol=1e-5)
-    g1 = jax.grad(lambda p: ppo_loss(NETS, p, garbage, v, PPO, False)[0])(params)
-    g2 = jax.grad(lambda p: ppo_loss(NETS, p, reduced, v, PPO, False)[0])(params)
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g1, g2)
+        np.testing.assert_allclose(r1["est_aux"][k], r2["est_aux"][k], rtol=1e-5)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+                           r1["ppo_grad"], r2["ppo_grad"])
+    # and the excluded sample really would have mattered
+    full = garbage.replace(transition=garbage.transition.replace(valid=jnp.ones(n)))
+    assert abs(float(fns[False](params, full, v, key)["ppo_loss"]) - float(r1["ppo_loss"])) > 1e-2
 
 
 def test_ppo_terms_match_numpy(setup):
@@ -137,10 +143,15 @@ def test_ppo_terms_match_numpy(setup):
     cfg = dataclasses.replace(PPO, clip_eps=0.1, value_clip_eps=0.05, entropy_coef=0.02,
                               value_coef=0.7)
     tr = batch.transition
-    enc = NETS.encoder.apply(params["encoder"], tr.history)
-    x = actor_input(enc.latent_mean, enc.velocity, tr.state, v, True)
-    mean, log_std = map(np.asarray, NETS.actor.apply(params["actor"], x))
-    value = np.asarray(NETS.critic.apply(params["critic"], tr.privileged_state))
+
+    @jax.jit
+    def forward(params, tr):
+        enc = NETS.encoder.apply(params["encoder"], tr.history)
+        x = actor_input(enc.latent_mean, enc.velocity, tr.state, v, True)
+        mean, log_std = NETS.actor.apply(params["actor"], x)
+        return mean, log_std, NETS.critic.apply(params["critic"], tr.privileged_state)
+
+    mean, log_std, value = map(np.asarray, forward(params, tr))
     act, old_lp, adv, ret = map(np.asarray, (tr.action, tr.log_prob, batch.advantage, batch.ret))
     std = np.exp(log_std)
     logp = np.sum(-0.5 * ((act - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
@@ -152,15 +163,18 @@ def test_ppo_terms_match_numpy(setup):
     ent = np.mean(np.sum(log_std + 0.5 * np.log(2 * np.pi * np.e), -1))
     m0, s0 = np.asarray(tr.mean), np.exp(np.asarray(tr.log_std))
     kl = np.mean(np.sum(np.log(std / s0) + (s0**2 + (m0 - mean) ** 2) / (2 * std**2) - 0.5, -1))
-    loss, aux = ppo_loss(NETS, params, batch, v, cfg, False)
+    loss, aux = jax.jit(lambda p, b: ppo_loss(NETS, p, b, v, cfg, False))(params, batch)
     np.testing.assert_allclose(aux["policy"], pol, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(aux["value"], val, rtol=1e-4)
     np.testing.assert_allclose(aux["entropy"], ent, rtol=1e-5)
     np.testing.assert_allclose(aux["kl"], kl, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(loss, pol + 0.7 * val - 0.02 * ent, rtol=1e-4, atol=1e-6)
     # distributions.kl of identical Gaussians is 0, sampling has the right moments
-    assert float(jnp.abs(distributions.kl(mean, log_std, mean, log_std)).max()) < 1e-6
-    s = distributions.sample(jax.random.PRNGKey(0), jnp.full((20000, 1), 2.0), jnp.full((20000, 1), np.log(0.5)))
+    kl_self, s = jax.jit(lambda m, l, k: (
+        distributions.kl(m, l, m, l),
+        distributions.sample(k, jnp.full((20000, 1), 2.0), jnp.full((20000, 1), np.log(0.5)))))(
+            mean, log_std, jax.random.PRNGKey(0))
+    assert float(jnp.abs(kl_self).max()) < 1e-6
     assert abs(float(s.mean()) - 2.0) < 0.02 and abs(float(s.std()) - 0.5) < 0.02
 
 
@@ -189,17 +203,15 @@ def synthetic_estimation_data(key, n, dt=0.1):
     return history, nxt, target
 
 
-def test_estimator_fits_synthetic_velocity():
+def test_estimator_fits_synthetic_velocity(setup):
     est = EstimatorConfig()
-    net = NetworkConfig(encoder_hidden=(64, 64), latent_dim=LATENT, decoder_hidden=(64,),
-                        actor_hidden=(8,), critic_hidden=(8,))
-    nets = make_networks(net, OBS, PRIV, H, A)
-    params = init_params(nets, jax.random.PRNGKey(0))
-    params = {k: params[k] for k in ("encoder", "decoder")}
+    nets = NETS
+    params = {k: setup[0][k] for k in ("encoder", "decoder")}
     v = jnp.asarray(VARIANTS["proposed"])
-    hist, nxt, tgt = synthetic_estimation_data(jax.random.PRNGKey(1), 4096)
-    hist_t, nxt_t, tgt_t = synthetic_estimation_data(jax.random.PRNGKey(2), 2048)
-    w = jnp.ones(hist.shape[0])
+    data = jax.jit(synthetic_estimation_data, static_argnums=1)
+    hist, nxt, tgt = data(jax.random.PRNGKey(1), 4096)
+    hist_t, nxt_t, tgt_t = data(jax.random.PRNGKey(2), 4096)
+    w = jnp.ones(hist.shape[0], jnp.float32)
     tx = optax.adam(3e-3)
 
     def loss(p, idx, key):
@@ -215,10 +227,10 @@ def test_estimator_fits_synthetic_velocity():
             u, o = tx.update(g, o, p)
             return (optax.apply_updates(p, u), o), None
         (p, _), _ = jax.lax.scan(step, (params, tx.init(params)),
-                                 jax.random.split(jax.random.PRNGKey(3), 1500))
+                                 jax.random.split(jax.random.PRNGKey(3), 800))
         return p
 
-    evaluate = jax.jit(lambda p: estimator_loss(nets, p, hist_t, nxt_t, tgt_t, jnp.ones(2048), v,
+    evaluate = jax.jit(lambda p: estimator_loss(nets, p, hist_t, nxt_t, tgt_t, jnp.ones(4096), v,
                                                 est, jax.random.PRNGKey(4))[1])
     before = evaluate(params)
     after = evaluate(fit(params))

@@ -18,11 +18,15 @@ CHECKPOINT_SUBDIR = "checkpoints"
 
 
 def make_manager(directory: str, max_to_keep: Optional[int] = 3,
-                 read_only: bool = False) -> ocp.CheckpointManager:
-    """A synchronous CheckpointManager on ``directory`` with items 'state' and 'meta'."""
+                 writable: bool = True) -> ocp.CheckpointManager:
+    """A synchronous CheckpointManager on ``directory`` with items 'state' and 'meta'.
+
+    ``writable=False`` (for reading) neither creates the directory, nor deletes leftover
+    temporary directories, nor prunes old checkpoints.
+    """
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=max_to_keep, enable_async_checkpointing=False, create=not read_only,
-        cleanup_tmp_directories=not read_only, read_only=read_only)
+        max_to_keep=max_to_keep if writable else None, enable_async_checkpointing=False,
+        create=writable, cleanup_tmp_directories=writable)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options,
                                  item_names=("state", "meta"))
 
@@ -52,7 +56,7 @@ def latest_step(directory: str) -> Optional[int]:
     """Latest complete checkpoint step in ``directory`` or None (also if it doesn't exist)."""
     if not os.path.isdir(directory):
         return None
-    return make_manager(directory, read_only=True).latest_step()
+    return make_manager(directory, writable=False).latest_step()
 
 
 def restore_latest(manager: ocp.CheckpointManager, target: Any) -> Optional[Tuple[int, Any, Dict]]:
@@ -90,9 +94,9 @@ def load_checkpoint(path: str, target: Any = None, step: Optional[int] = None) -
     if os.path.isdir(os.path.join(path, CHECKPOINT_SUBDIR)):
         path = os.path.join(path, CHECKPOINT_SUBDIR)
     base = os.path.basename(path.rstrip("/"))
-    if step is None and base.isdigit() and not make_manager(path, read_only=True).all_steps():
+    if step is None and base.isdigit() and not make_manager(path, writable=False).all_steps():
         step, path = int(base), os.path.dirname(path)  # a step directory itself
-    manager = make_manager(path, read_only=True)
+    manager = make_manager(path, writable=False)
     steps = manager.all_steps()
     if step is None:
         if not steps:

@@ -67,10 +67,11 @@ def normalize_obs(stats: ObsStats, obs: Dict[str, jax.Array], clip: float | None
     }
 
 
-def normalize_state(stats: ObsStats, state: jax.Array, clip: float | None,
-                    enabled: bool = True) -> jax.Array:
-    """Normalise an o_t-shaped array (e.g. the decoder target o_{t+1})."""
+def normalize_leaf(stats: ObsStats, name: str, x: jax.Array, clip: float | None,
+                   enabled: bool = True) -> jax.Array:
+    """Normalise an array shaped like the ``name`` leaf ('state' or 'privileged_state');
+    e.g. the decoder target o_{t+1} or the privileged state reached by a transition."""
     if not enabled:
-        return state
-    y = (state - stats.mean["state"]) / stats.std["state"]
+        return x
+    y = (x - stats.mean[name]) / stats.std[name]
     return y if clip is None else jnp.clip(y, -clip, clip)

@@ -11,7 +11,7 @@ from flax import struct
 from omega.agents import distributions
 from omega.agents.config import TrainConfig
 from omega.agents.networks import Networks, policy_forward
-from omega.agents.normalization import ObsStats, normalize_obs, normalize_state
+from omega.agents.normalization import ObsStats, normalize_leaf, normalize_obs
 from omega.agents.types import Transition
 
 
@@ -72,10 +72,9 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             ok_next = (jnp.isfinite(nxt.reward) & _finite(nxt_state) & _finite(nxt_priv))
             valid = (ok_now & ok_next & (nxt.info["nonfinite"] <= 0)).astype(jnp.float32)
             reward = _sanitize(nxt.reward)
-            nxt_state_n = normalize_state(obs_stats, _sanitize(nxt_state), clip, norm_on)
-            nxt_priv_n = normalize_obs(
-                obs_stats, {"state": nxt_state_n, "history": n["history"],
-                            "privileged_state": _sanitize(nxt_priv)}, clip, norm_on)["privileged_state"]
+            nxt_state_n = normalize_leaf(obs_stats, "state", _sanitize(nxt_state), clip, norm_on)
+            nxt_priv_n = normalize_leaf(obs_stats, "privileged_state", _sanitize(nxt_priv), clip,
+                                        norm_on)
             next_value = nets.critic.apply(params["critic"], nxt_priv_n)
 
             tr = Transition(

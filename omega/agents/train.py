@@ -85,6 +85,10 @@ def _strong(x: Any) -> jax.Array:
     return jnp.asarray(x, dtype=x.dtype)
 
 
+def _global_norm(tree) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(x.astype(jnp.float32) ** 2) for x in jax.tree_util.tree_leaves(tree)))
+
+
 def _subtree(tree: Dict[str, Any], keys) -> Dict[str, Any]:
     return {k: tree[k] for k in keys}
 
@@ -151,17 +155,16 @@ def make_trainer(config: TrainConfig, env: Any) -> Trainer:
         e_upd = jax.tree_util.tree_map(lambda u: -est.learning_rate * u, e_upd)
         params = {**optax.apply_updates(_subtree(params, POLICY_KEYS), p_upd),
                   **optax.apply_updates(_subtree(params, ESTIMATOR_KEYS), e_upd)}
-        aux = {**aux, "total": loss, "grad_norm": optax.global_norm(grads), "learning_rate": lr}
+        aux = {**aux, "total": loss, "grad_norm": _global_norm(grads), "learning_rate": lr}
         return (params, p_opt, e_opt, lr, variant), aux
 
     def iteration(state: TrainState, _) -> Tuple[TrainState, Metrics]:
         rng, k_roll, k_sgd = jax.random.split(state.rng, 3)
         env_state, tracker, traj, stats = rollout(state.params, state.obs_stats, state.variant,
                                                   state.env_state, state.tracker, k_roll)
-        adv, ret = compute_gae(traj.reward, traj.value, traj.next_value, traj.done,
-                               traj.truncation, ppo.gamma, ppo.gae_lambda)
         valid = traj.valid
-        adv = jnp.where(valid > 0, adv, 0.0)
+        adv, ret = compute_gae(traj.reward, traj.value, traj.next_value, traj.done,
+                               traj.truncation, ppo.gamma, ppo.gae_lambda, valid)
         if ppo.normalize_advantages:
             mu = masked_mean(adv, valid)
             var = masked_mean((adv - mu) ** 2, valid)

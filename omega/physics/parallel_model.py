@@ -21,11 +21,13 @@ orientation does not matter), and the rigid foot works as well. Each shank's spi
 axis is an idle DoF of the ball joint (the point constraints do not fix it); the knee armature and
 damping keep it benign.
 
-Stability facts designed around (measured, see docs/parallel_model.md and
-tests/test_parallel_model.py): float32 MJX keeps the chains closed only if the knee ball joints
-carry a little armature and damping (:data:`KNEE_ARMATURE`, :data:`KNEE_DAMPING`); the hips need a
-realistic rotor armature (:data:`HIP_ARMATURE_KGM2`) or large torques overrun the joint limits and
-produce NaN.
+Stability (measured here, numbers in docs/parallel_model.md): at a 2 ms step the chains stay
+closed to ~0.6 mm through drops and hops and to 2–5 mm under random PD targets, in CPU MuJoCo and
+float32 MJX alike; at 5 ms the random-target case reaches 15–28 mm, hence
+:data:`RECOMMENDED_TIMESTEP_S`. Without the knee armature/damping (:data:`KNEE_ARMATURE`,
+:data:`KNEE_DAMPING`) random PD targets blow the simulation up (MJX: NaN); with less hip armature
+(:data:`HIP_ARMATURE_KGM2`) the errors grow; the stiffer hip-limit solref keeps ±9 N·m from pushing
+the hips far past their limits.
 """
 
 from __future__ import annotations
@@ -63,6 +65,11 @@ KNEE_DAMPING = 0.01  # [N·m·s/rad] idem
 # is clamped by MuJoCo to ≥ 2·timestep, so this is effectively "as stiff as the step allows".
 CONNECT_SOLREF = (0.004, 1.0)
 CONNECT_SOLIMP = (0.95, 0.99, 0.001)
+
+# Hip joint-limit softness. MuJoCo scales constraint stiffness with the joint's inertia; with the
+# light leg the default (0.02 s) let ±9 N·m push a hip ~45° past its limit. The time constant is
+# clamped to ≥ 2·timestep by MuJoCo.
+HIP_LIMIT_SOLREF = (0.004, 1.0)
 
 # Timestep used by the tests and recommended for the closed chain [s] (the template runs at the
 # PD period 1/200 s; the closed chain keeps its tighter bound at 1/500 s, the robot's PD rate).
@@ -129,7 +136,7 @@ def _leg_xml(leg: ParallelLeg) -> str:
             </body>"""
         out.append(f"""
       <body name="thigh{i}" pos="{_fmt(hip)}" quat="{_fmt(_quat_z(a))}">
-        <joint name="hip{i}" type="hinge" axis="-1 0 0" range="{lo} {hi}" armature="{HIP_ARMATURE_KGM2}" damping="{HIP_DAMPING}"/>
+        <joint name="hip{i}" type="hinge" axis="-1 0 0" range="{lo} {hi}" solreflimit="{_fmt(HIP_LIMIT_SOLREF)}" armature="{HIP_ARMATURE_KGM2}" damping="{HIP_DAMPING}"/>
         <inertial pos="0 {D / 2} 0" mass="{THIGH_MASS_KG}" diaginertia="{ti:.6g} {ta} {ti:.6g}"/>
         <geom name="thigh{i}_vis" type="capsule" fromto="0 0 0 0 {D} 0" size="0.008" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
         <site name="knee{i}_site" pos="0 {D} 0" size="0.006"/>

@@ -1,0 +1,197 @@
+"""The paper's ablation: proposed (latent + estimation) vs estimation-only vs latent-only.
+
+    python -m experiments.ablation                   # small CPU default, ~10 minutes on 2 cores
+    python -m experiments.ablation --preset paper    # the full study on one GPU
+
+Trains every (variant, seed) in ONE vmapped XLA program (chunked, checkpointed after every chunk;
+starting again with the same --out resumes), then evaluates each policy on a grid of commanded
+speed × gait period, inside the training ranges and beyond them (out of distribution).
+
+Outputs in --out: train/ (checkpoints, metrics.jsonl), eval.csv, eval.json, heatmap_speed_error.png,
+heatmap_survival.png, gait.json, summary.md.
+"""
+
+from __future__ import annotations
+
+from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
+
+cpu_safe_xla_flags()
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from omega.agents.runner import run_training  # noqa: E402
+from omega.agents.train import make_trainer  # noqa: E402
+from omega.agents.variants import VARIANTS  # noqa: E402
+from omega.evaluation import make_evaluator, make_policy  # noqa: E402
+from experiments.common import (  # noqa: E402
+    add_common_args, eval_env, init_sweep, resolve, run_list, train_config, training_env, write_json,
+)
+
+# Evaluation grid (chosen): training ranges are vx ∈ [−0.3, 0.3] m/s, T ∈ [0.36, 0.44] s.
+GRID_SPEEDS = (-0.5, -0.3, -0.15, 0.0, 0.15, 0.3, 0.5)
+GRID_PERIODS = (0.32, 0.36, 0.40, 0.44, 0.48)
+CPU_GRID_SPEEDS = (-0.3, 0.0, 0.3, 0.5)
+CPU_GRID_PERIODS = (0.36, 0.40, 0.48)
+
+
+def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123):
+    """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes.
+    Returns dict of arrays with shape (runs, len(periods), len(speeds), episodes)."""
+    env = eval_env(preset)
+    policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
+    steps = int(round(preset["eval_seconds"] * env.config.policy_hz))
+    evaluate = make_evaluator(env, policy, steps)
+    n_ep = preset["eval_episodes"]
+    pp, ss = np.meshgrid(np.asarray(periods), np.asarray(speeds), indexing="ij")
+    cmd = np.stack([ss, np.zeros_like(ss)], -1).reshape(-1, 2)
+    per = pp.reshape(-1)
+    cmd = jnp.asarray(np.repeat(cmd, n_ep, 0), jnp.float32)
+    per = jnp.asarray(np.repeat(per, n_ep), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(seed), cmd.shape[0])  # same episodes for every run
+
+    def one_run(params, obs_stats, variant):
+        return jax.vmap(evaluate, in_axes=(None, None, None, 0, 0, 0))(params, obs_stats, variant, cmd, per, keys)
+
+    out = jax.jit(jax.vmap(one_run))(state.params, state.obs_stats, state.variant)
+    return {k: np.asarray(v).reshape(v.shape[0], len(periods), len(speeds), n_ep) for k, v in out.items()}
+
+
+def in_distribution(speed, period, env_cfg):
+    return env_cfg.cmd_vx_range[0] <= speed <= env_cfg.cmd_vx_range[1] and env_cfg.period_range[0] <= period <= env_cfg.period_range[1]
+
+
+def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    files = []
+    for metric, label, cmap, vrange in (("speed_error", "mean speed tracking error [m/s]", "Reds_r", None),
+                                        ("survived", "survival rate", "Reds", (0.0, 1.0))):
+        names = list(per_variant)
+        vals = np.stack([per_variant[n][metric] for n in names])
+        lo, hi = vrange or (float(np.nanmin(vals)), float(np.nanmax(vals)))
+        fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+        for ax, name, v in zip(axes[0], names, vals):
+            im = ax.imshow(v, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+            ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
+            ax.set_yticks(range(len(periods)), [f"{p:g}" for p in periods])
+            ax.set_xlabel("commanded v_x [m/s]")
+            ax.set_ylabel("gait period T [s]")
+            ax.set_title(name.replace("_", " "))
+            for i, p in enumerate(periods):
+                for j, s in enumerate(speeds):
+                    ax.text(j, i, f"{v[i, j]:.2f}", ha="center", va="center", fontsize=7)
+            ids = [j for j, s in enumerate(speeds) if env_cfg.cmd_vx_range[0] <= s <= env_cfg.cmd_vx_range[1]]
+            ips = [i for i, p in enumerate(periods) if env_cfg.period_range[0] <= p <= env_cfg.period_range[1]]
+            if ids and ips:
+                ax.add_patch(Rectangle((min(ids) - 0.5, min(ips) - 0.5), len(ids), len(ips), fill=False, lw=2, ec="k", ls="--"))
+        fig.colorbar(im, ax=axes[0].tolist(), label=label, shrink=0.9)
+        fig.suptitle(f"Ablation: {label} (mean over seeds; dashed = training range)")
+        path = out_dir / f"heatmap_{metric}.png"
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        files.append(path)
+    return files
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(p, "runs/ablation")
+    p.add_argument("--variants", default=",".join(VARIANTS), help="comma list of variants (default: all three)")
+    p.add_argument("--eval-only", action="store_true", help="skip training; evaluate the latest checkpoint")
+    a = p.parse_args(argv)
+    enable_compilation_cache()
+    preset = resolve(a)
+    variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; choose from {list(VARIANTS)}")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = run_list(variants, preset["seeds"])
+    t_start = time.perf_counter()
+    env = training_env(preset)
+    tcfg = train_config(preset)
+    trainer = make_trainer(tcfg, env)
+    state = init_sweep(trainer, runs)
+    print(f"[ablation] {len(runs)} runs ({', '.join(variants)} x {preset['seeds']} seeds), {tcfg.num_envs} envs each, "
+          f"{preset['num_chunks']} chunks x {tcfg.iterations_per_chunk} iterations, device {jax.devices()[0].device_kind}", flush=True)
+    chunk = jax.jit(jax.vmap(trainer.train_chunk))
+    if not a.eval_only:
+        state, _ = run_training(chunk, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True))
+    else:
+        from omega.agents import checkpoint as ckpt
+
+        mgr = ckpt.make_manager(str(out / "train" / ckpt.CHECKPOINT_SUBDIR))
+        got = ckpt.restore_latest(mgr, state)
+        if got is None:
+            raise SystemExit(f"--eval-only: no checkpoint in {out / 'train'}")
+        state = got[1]
+    t_train = time.perf_counter() - t_start
+    speeds = CPU_GRID_SPEEDS if a.preset == "cpu" else GRID_SPEEDS
+    periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
+    print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
+    res = evaluate_sweep(trainer, state, preset, speeds, periods)
+    t_total = time.perf_counter() - t_start
+
+    # ---- tables
+    rows = []
+    per_variant = {}
+    for v in variants:
+        idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
+        seed_means = {k: np.nanmean(res[k][idx], axis=-1) for k in ("speed_error", "survived", "hop_period_s", "flight_fraction")}
+        per_variant[v] = {k: np.nanmean(x, axis=0) for k, x in seed_means.items()}
+        for i, per in enumerate(periods):
+            for j, spd in enumerate(speeds):
+                rows.append({
+                    "variant": v, "speed": spd, "period": per, "in_distribution": in_distribution(spd, per, env.config),
+                    **{f"{k}_mean": float(np.nanmean(seed_means[k][:, i, j])) for k in seed_means},
+                    **{f"{k}_std_seeds": float(np.nanstd(seed_means[k][:, i, j])) for k in seed_means},
+                })
+    with open(out / "eval.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    summary = {}
+    for v in variants:
+        idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
+        id_mask = np.array([[in_distribution(s, p_, env.config) for s in speeds] for p_ in periods])
+        def agg(key, mask):
+            per_seed = [float(np.nanmean(res[key][i][mask])) for i in idx]
+            return {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)), "per_seed": per_seed}
+        summary[v] = {"id": {k: agg(k, id_mask) for k in ("speed_error", "survived", "hop_period_s", "flight_fraction")},
+                      "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "survived")}}
+    ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
+    write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
+                                   "train_seconds": t_train, "total_seconds": t_total, "preset": preset,
+                                   "device": jax.devices()[0].device_kind})
+    figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)
+    lines = [f"# Ablation ({a.preset} preset)", "",
+             f"{len(runs)} runs, {preset['num_envs']} envs each, {preset['num_chunks'] * preset['iterations_per_chunk']} PPO iterations; "
+             f"device {jax.devices()[0].device_kind}; wall time {t_total / 60:.1f} min (training {t_train / 60:.1f} min, compile included).", "",
+             "| variant | ID speed error [m/s] | ID survival | OOD speed error | OOD survival | hop period (ID) [s] | cycles with flight (ID) |",
+             "|---|---|---|---|---|---|---|"]
+    for v in variants:
+        s = summary[v]
+        f = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"  # noqa: E731
+        lines.append(f"| {v} | {f(s['id']['speed_error'])} | {f(s['id']['survived'])} | {f(s['ood']['speed_error'])} | "
+                     f"{f(s['ood']['survived'])} | {f(s['id']['hop_period_s'])} | {f(s['id']['flight_fraction'])} |")
+    lines += ["", f"Ranking by in-distribution speed error (best first): {' > '.join(ranking)}. Spread is ± std across seeds.",
+              "", *[f"![{p.stem}]({p.name})" for p in figs]]
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines[:4 + 2 + len(variants) + 2]))
+    print(f"[ablation] wrote {out}/summary.md, eval.csv, eval.json, {', '.join(p.name for p in figs)}")
+
+
+if __name__ == "__main__":
+    main()

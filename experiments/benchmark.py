@@ -1,0 +1,180 @@
+"""Speed of every layer, side by side on one device: kinematics, raw ``mjx.step``, the environment
+step, and one fused training iteration (and the vmapped ablation sweep).
+
+    python -m experiments.benchmark --only kin,env --env-batch 256          # CPU
+    python -m experiments.benchmark --env-batch 4096,16384 --train-envs 4096  # GPU
+
+Prints a table (steps per second, ratio to raw stepping, compile time, peak device memory) and
+writes it as JSON (``--out``). Figures go in docs/benchmarks.md with card, date, command, commit.
+Timings here are measurements for the record, never test assertions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
+
+cpu_safe_xla_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _timeit(fn, *args, repeats: int = 5):
+    """(compile+first call seconds, best steady-state seconds per call)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def _peak_memory_mb():
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+        return stats.get("peak_bytes_in_use", 0) / 2**20
+    except Exception:  # CPU backends may not report
+        return float("nan")
+
+
+def bench_kin(batches):
+    from omega.kin import fk, ik, jacobian, torque_map
+
+    rows = []
+    for n in batches:
+        q = jax.random.uniform(jax.random.PRNGKey(0), (n, 3), minval=-0.5, maxval=1.0)
+        x = fk(q)
+        qs = jnp.tile(jnp.array([0.1, -0.1, 0.42]), (n, 1))
+        for name, fn, arg in (
+            ("ik", jax.jit(ik), (x,)),
+            ("jacobian", jax.jit(jacobian), (q,)),
+            ("torque_map", jax.jit(lambda a, b, c: torque_map(a, b, c)[0]), (qs, qs * 0.1, q)),
+        ):
+            first, best = _timeit(fn, *arg, repeats=20)
+            rows.append({"layer": f"kin.{name}", "batch": n, "compile_s": first, "call_us": best * 1e6,
+                         "per_sample_ns": best / n * 1e9})
+    return rows
+
+
+def bench_env(batches, steps: int = 20):
+    from mujoco import mjx
+
+    from omega.physics.config import EnvConfig
+    from omega.physics.env import HopperEnv
+
+    env = HopperEnv(EnvConfig())
+    nsub = env.config.n_substeps
+    rows = []
+    for n in batches:
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        state = jax.jit(jax.vmap(env.reset))(keys)
+        actions = jnp.zeros((n, 3))
+
+        def raw(data):
+            def body(d, _):
+                return jax.vmap(lambda dd: mjx.step(env.mjx_model, dd))(d), None
+
+            return jax.lax.scan(body, data, None, length=steps * nsub)[0]
+
+        def envstep(s):
+            def body(c, _):
+                return jax.vmap(env.step)(c, actions), None
+
+            return jax.lax.scan(body, s, None, length=steps)[0]
+
+        raw_j, env_j = jax.jit(raw), jax.jit(envstep)
+        c_raw, t_raw = _timeit(raw_j, state.data, repeats=3)
+        c_env, t_env = _timeit(env_j, state, repeats=3)
+        raw_sps = n * steps / t_raw  # control steps (nsub substeps each) per second
+        env_sps = n * steps / t_env
+        rows.append({"layer": "mjx.step (x%d substeps)" % nsub, "batch": n, "compile_s": c_raw, "steps_per_s": raw_sps, "ratio": 1.0})
+        rows.append({"layer": "env.step", "batch": n, "compile_s": c_env, "steps_per_s": env_sps, "ratio": env_sps / raw_sps,
+                     "peak_mem_mb": _peak_memory_mb()})
+    return rows
+
+
+def bench_train(num_envs: int, sweep: int, iterations: int):
+    from omega.agents.config import TrainConfig
+    from omega.agents.train import make_trainer
+    from omega.agents.variants import variant_array
+    from omega.physics.config import EnvConfig
+    from omega.physics.env import HopperEnv
+
+    env = HopperEnv(EnvConfig())
+    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
+    trainer = make_trainer(cfg, env)
+    rows = []
+    for runs in sorted({1, sweep}):
+        keys = jax.random.split(jax.random.PRNGKey(0), runs)
+        variants = jnp.stack([variant_array(v) for v in (["proposed", "estimation_only", "latent_only"] * runs)[:runs]])
+        state = jax.jit(jax.vmap(trainer.init))(keys, variants)
+        chunk = jax.jit(jax.vmap(trainer.train_chunk))
+        t0 = time.perf_counter()
+        state, _ = chunk(state)
+        jax.block_until_ready(state)
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        state, _ = chunk(state)
+        jax.block_until_ready(state)
+        dt = time.perf_counter() - t0
+        sps = runs * num_envs * cfg.num_steps * iterations / dt
+        rows.append({"layer": f"train iteration ({runs} run{'s' if runs > 1 else ''})", "batch": num_envs * runs,
+                     "compile_s": compile_s, "steps_per_s": sps, "peak_mem_mb": _peak_memory_mb()})
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", default="kin,env,train", help="comma list of sections: kin, env, train")
+    p.add_argument("--kin-batch", default="1,65536", help="kinematics batch sizes")
+    p.add_argument("--env-batch", default="256", help="environment batch sizes")
+    p.add_argument("--train-envs", type=int, default=256, help="environments per training run")
+    p.add_argument("--sweep", type=int, default=15, help="runs in the vmapped sweep (3 variants x 5 seeds = 15)")
+    p.add_argument("--train-iterations", type=int, default=2, help="iterations per timed chunk")
+    p.add_argument("--out", default="runs/benchmark.json", help="JSON output path")
+    a = p.parse_args(argv)
+    enable_compilation_cache()
+    only = set(a.only.split(","))
+    rows = []
+    if "kin" in only:
+        rows += bench_kin([int(b) for b in a.kin_batch.split(",")])
+    if "env" in only:
+        rows += bench_env([int(b) for b in a.env_batch.split(",")])
+    raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
+    if "train" in only:
+        tr = bench_train(a.train_envs, a.sweep, a.train_iterations)
+        for r in tr:
+            if a.train_envs in raw:
+                r["ratio"] = r["steps_per_s"] / raw[a.train_envs] / (r["batch"] // a.train_envs)
+        rows += tr
+    try:
+        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+    except Exception:
+        commit = "unknown"
+    meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+            "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node()}
+    print(f"# {meta}")
+    print(f"{'layer':34s} {'batch':>7s} {'compile s':>9s} {'steps/s':>12s} {'ratio':>6s} {'call us':>10s} {'mem MB':>8s}")
+    for r in rows:
+        print(f"{r['layer']:34s} {r['batch']:7d} {r.get('compile_s', float('nan')):9.2f} {r.get('steps_per_s', float('nan')):12.0f} "
+              f"{r.get('ratio', float('nan')):6.2f} {r.get('call_us', float('nan')):10.1f} {r.get('peak_mem_mb', float('nan')):8.0f}")
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

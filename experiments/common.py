@@ -1,0 +1,81 @@
+"""Shared pieces of the experiment entry points: presets, the trained sweep, option conventions."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omega.agents.config import PPOConfig, TrainConfig
+from omega.agents.train import make_trainer
+from omega.agents.variants import VARIANTS, variant_array
+from omega.physics.config import EnvConfig, PushConfig
+from omega.physics.env import HopperEnv
+from omega.physics.terrain import TerrainConfig
+
+# Presets. "cpu": real but small, about ten minutes on a 2-core CPU. "paper": the full study on one GPU.
+PRESETS = {
+    "cpu": dict(num_envs=64, num_steps=24, iterations_per_chunk=10, num_chunks=6, seeds=1,
+                eval_episodes=4, eval_seconds=6.0, terrain="flat"),
+    "paper": dict(num_envs=4096, num_steps=24, iterations_per_chunk=50, num_chunks=12, seeds=5,
+                  eval_episodes=32, eval_seconds=20.0, terrain="mixed"),
+}
+ALL_TERRAINS = TerrainConfig(types=("flat", "slope", "rough_slope", "stairs"), proportions=(0.4, 0.2, 0.2, 0.2))
+
+
+def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
+    """The option convention shared by every experiment."""
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="size of the run (default: cpu)")
+    p.add_argument("--out", default=default_out, help="output folder (checkpoints, metrics, figures); reused to resume")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per variant (preset default)")
+    p.add_argument("--envs", type=int, default=None, help="environments per training run (preset default)")
+    p.add_argument("--chunks", type=int, default=None, help="training chunks (budget = chunks x iterations per chunk)")
+    p.add_argument("--iterations-per-chunk", type=int, default=None, help="PPO iterations per chunk (one XLA program)")
+
+
+def resolve(args) -> dict:
+    cfg = dict(PRESETS[args.preset])
+    for k, a in (("seeds", "seeds"), ("num_envs", "envs"), ("num_chunks", "chunks"), ("iterations_per_chunk", "iterations_per_chunk")):
+        if getattr(args, a, None) is not None:
+            cfg[k] = getattr(args, a)
+    return cfg
+
+
+def training_env(preset: dict, planar: bool = False) -> HopperEnv:
+    terrain = ALL_TERRAINS if preset["terrain"] == "mixed" else TerrainConfig()
+    return HopperEnv(EnvConfig(terrain=terrain, planar=planar))
+
+
+def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None, terrain: TerrainConfig | None = None) -> HopperEnv:
+    return HopperEnv(EnvConfig(terrain=terrain or TerrainConfig(), planar=planar, episode_length_s=preset["eval_seconds"] + 1.0,
+                               push=push or PushConfig(random_interval_s=0.0)))
+
+
+def train_config(preset: dict) -> TrainConfig:
+    return TrainConfig(num_envs=preset["num_envs"], num_steps=preset["num_steps"],
+                       iterations_per_chunk=preset["iterations_per_chunk"], num_chunks=preset["num_chunks"],
+                       ppo=PPOConfig())
+
+
+def run_list(variants, seeds: int):
+    """[(variant name, seed)] in run order."""
+    return [(v, s) for v in variants for s in range(seeds)]
+
+
+def init_sweep(trainer, runs, base_seed: int = 0):
+    keys = jnp.stack([jax.random.PRNGKey(base_seed + 1000 * list(VARIANTS).index(v) + s) for v, s in runs])
+    variants = jnp.stack([variant_array(v) for v, _ in runs])
+    return jax.jit(jax.vmap(trainer.init))(keys, variants)
+
+
+def run_slice(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=1, default=lambda o: np.asarray(o).tolist()))
