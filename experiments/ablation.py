@@ -31,7 +31,8 @@ from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from experiments.common import (  # noqa: E402
-    add_common_args, eval_env, init_sweep, resolve, run_list, train_config, training_env, write_json,
+    add_common_args, eval_env, init_sweep, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    training_env, write_json,
 )
 
 # Evaluation grid (chosen): training ranges are vx ∈ [−0.3, 0.3] m/s, T ∈ [0.36, 0.44] s.
@@ -59,7 +60,12 @@ def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123):
     def one_run(params, obs_stats, variant):
         return jax.vmap(evaluate, in_axes=(None, None, None, 0, 0, 0))(params, obs_stats, variant, cmd, per, keys)
 
-    out = jax.jit(jax.vmap(one_run))(state.params, state.obs_stats, state.variant)
+    if jax.default_backend() == "cpu":  # one run at a time on the CPU (see make_sweep_chunk)
+        f = jax.jit(one_run)
+        n = state.variant.shape[0]
+        out = stack_trees([f(*(run_slice(x, i) for x in (state.params, state.obs_stats, state.variant))) for i in range(n)])
+    else:
+        out = jax.jit(jax.vmap(one_run))(state.params, state.obs_stats, state.variant)
     return {k: np.asarray(v).reshape(v.shape[0], len(periods), len(speeds), n_ep) for k, v in out.items()}
 
 
@@ -108,6 +114,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, "runs/ablation")
     p.add_argument("--variants", default=",".join(VARIANTS), help="comma list of variants (default: all three)")
+    p.add_argument("--sweep", choices=("auto", "vmap", "sequential"), default="auto",
+                   help="vmap: all runs in one XLA program; sequential: one run at a time (auto: vmap on GPU, sequential on CPU)")
     p.add_argument("--eval-only", action="store_true", help="skip training; evaluate the latest checkpoint")
     a = p.parse_args(argv)
     enable_compilation_cache()
@@ -126,7 +134,8 @@ def main(argv=None):
     state = init_sweep(trainer, runs)
     print(f"[ablation] {len(runs)} runs ({', '.join(variants)} x {preset['seeds']} seeds), {tcfg.num_envs} envs each, "
           f"{preset['num_chunks']} chunks x {tcfg.iterations_per_chunk} iterations, device {jax.devices()[0].device_kind}", flush=True)
-    chunk = jax.jit(jax.vmap(trainer.train_chunk))
+    chunk, mode = make_sweep_chunk(trainer, a.sweep)
+    print(f"[ablation] sweep mode: {mode}", flush=True)
     if not a.eval_only:
         state, _ = run_training(chunk, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True))
     else:

@@ -67,10 +67,47 @@ def run_list(variants, seeds: int):
     return [(v, s) for v in variants for s in range(seeds)]
 
 
+def run_key(variant: str, seed: int, base_seed: int = 0):
+    """The PRNG key of one (variant, seed) run: the same whether it trains alone or in a sweep."""
+    return jax.random.PRNGKey(base_seed + 1000 * list(VARIANTS).index(variant) + seed)
+
+
 def init_sweep(trainer, runs, base_seed: int = 0):
-    keys = jnp.stack([jax.random.PRNGKey(base_seed + 1000 * list(VARIANTS).index(v) + s) for v, s in runs])
-    variants = jnp.stack([variant_array(v) for v, _ in runs])
-    return jax.jit(jax.vmap(trainer.init))(keys, variants)
+    """Initial states of all runs, stacked along a leading run axis.
+
+    Each run is initialised by the same jitted ``init`` and the results stacked, rather than by
+    ``vmap(init)``: a vmapped orthogonal initialiser becomes a batched LAPACK QR, which can
+    deadlock XLA's CPU thread pool on small machines (seen on 2 cores).
+    """
+    init = jax.jit(trainer.init)
+    states = [init(run_key(v, s, base_seed), variant_array(v)) for v, s in runs]
+    return stack_trees(states)
+
+
+def stack_trees(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def make_sweep_chunk(trainer, mode: str = "auto"):
+    """``chunk(stacked_state) -> (stacked_state, stacked_metrics)`` for a sweep of runs.
+
+    ``vmap``: all runs in one XLA program (the design; used on accelerators). ``sequential``:
+    one program per run, called in turn — the CPU default, because nested batched LAPACK calls
+    inside MJX (Cholesky) can deadlock XLA's CPU thread pool on 2-core machines. Both give each
+    run the result of training it alone.
+    """
+    if mode == "auto":
+        mode = "sequential" if jax.default_backend() == "cpu" else "vmap"
+    if mode == "vmap":
+        return jax.jit(jax.vmap(trainer.train_chunk)), mode
+    single = jax.jit(trainer.train_chunk)
+
+    def chunk(state):
+        n = jax.tree.leaves(state)[0].shape[0]
+        outs = [single(run_slice(state, i)) for i in range(n)]
+        return stack_trees([o[0] for o in outs]), stack_trees([o[1] for o in outs])
+
+    return chunk, mode
 
 
 def run_slice(tree, i: int):

@@ -5,19 +5,23 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+CPU_XLA_FLAGS = "--xla_cpu_enable_concurrency_optimized_scheduler=false --xla_cpu_multi_thread_eigen=false"
+
 # Where JAX's persistent compilation cache lives unless OMEGA_JAX_CACHE says otherwise.
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "omega" / "jax"
 
 
 def cpu_safe_xla_flags() -> None:
-    """Set the XLA flag that avoids a batched-Cholesky deadlock of MJX on small CPUs.
+    """Set the XLA flags that avoid two CPU deadlocks seen on small (2-core) machines: MJX's
+    batched Cholesky under the concurrency-optimized scheduler, and the multi-threaded Eigen pool
+    wedging on vmapped programs (a vmapped sweep hung at 0% CPU in ``block_until_ready``).
 
     Must run before JAX initialises its backend (import-time of the experiment modules).
     """
-    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-    flags = os.environ.get("XLA_FLAGS", "")
-    if flag not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+    for flag in CPU_XLA_FLAGS.split():
+        flags = os.environ.get("XLA_FLAGS", "")
+        if flag.split("=")[0] not in flags:
+            os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:

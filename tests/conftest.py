@@ -2,12 +2,12 @@
 
 import os
 
-# Batched MJX with constraints can deadlock in XLA's batched Cholesky on a 2-core CPU without this.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+from omega.utils import cpu_safe_xla_flags, enable_compilation_cache  # noqa: E402
+
+# Batched MJX can deadlock on a 2-core CPU without these flags (see omega.utils).
+cpu_safe_xla_flags()
 
 import jax  # noqa: E402
-
-from omega.utils import enable_compilation_cache  # noqa: E402
 
 enable_compilation_cache()
 jax.config.update("jax_default_matmul_precision", "highest")

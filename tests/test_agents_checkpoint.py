@@ -17,7 +17,7 @@ from omega.agents.toy_env import ToyHopEnv
 from omega.agents.variants import VARIANTS
 
 # Same program as tests/test_agents_train.py, so one compilation serves both modules.
-CONFIG = small_config(iterations_per_chunk=5)
+CONFIG = small_config(iterations_per_chunk=2)
 ENV = ToyHopEnv(nonfinite_prob=1e-3)
 IPC = CONFIG.iterations_per_chunk
 
@@ -68,7 +68,7 @@ def test_resume_is_bit_identical(compiled, init_state, uninterrupted, tmp_path):
     for a, b in zip(read_rows(out), read_rows(full_dir)):
         assert a == b
     # progress: one line per chunk with the main quantities
-    assert len(full_lines) == 2 and full_lines[1].startswith("chunk 2/2 | it 10 |")
+    assert len(full_lines) == 2 and full_lines[1].startswith(f"chunk 2/2 | it {2 * IPC} |")
     for word in ("steps/s", "return", "ep len", "survival", "pol", "val", "vel", "rec", "lr"):
         assert word in full_lines[0]
     if os.path.isdir(os.path.join(full_dir, "tensorboard")):
@@ -155,21 +155,29 @@ def test_divergence_stops_and_keeps_last_good(compiled, init_state, tmp_path):
 
 def test_batched_sweep_run(compiled, tmp_path):
     # same batch shape as the sweep in test_agents_train.py: one compiled program
+    ipc = IPC
     runs = [(0, "proposed"), (1, "estimation_only"), (2, "latent_only")]
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in runs])
     variants = jnp.stack([jnp.asarray(VARIANTS[v]) for _, v in runs])
     init = compiled.batched_init(keys, variants)
     out = str(tmp_path / "sweep")
     lines = []
-    state, metrics = run_training(compiled.batched_train_chunk, init, 1, out, print_fn=lines.append)
-    assert lines[0].startswith("[3 runs, mean] chunk 1/1")
+    state, metrics = run_training(compiled.batched_train_chunk, init, 2, out, print_fn=lines.append)
+    assert lines[0].startswith("[3 runs, mean] chunk 1/2")
     rows = read_rows(out)
-    assert len(rows) == len(runs) * IPC
+    assert len(rows) == len(runs) * 2 * ipc
     for r in range(len(runs)):
         mine = [row for row in rows if row["run"] == r]
-        assert [row["iteration"] for row in mine] == list(range(1, IPC + 1))
+        assert [row["iteration"] for row in mine] == list(range(1, 2 * ipc + 1))
+        mine = mine[ipc:]  # the last chunk
         np.testing.assert_allclose([row["mean_reward"] for row in mine], metrics["mean_reward"][r],
                                    rtol=1e-6)
     loaded, meta = load_checkpoint(out, target=init)
     assert leaves_equal(loaded, state) and meta["runs"] == 3
     assert loaded.params["actor"]["params"]["log_std"].shape == (3, ENV.action_size)
+    # batched resume is bit-identical as well
+    out2 = str(tmp_path / "sweep_resumed")
+    run_training(compiled.batched_train_chunk, init, 1, out2, print_fn=lambda s: None)
+    resumed, _ = run_training(compiled.batched_train_chunk, init, 2, out2, print_fn=lambda s: None)
+    assert leaves_equal(resumed, state)
+    assert read_rows(out2) == rows

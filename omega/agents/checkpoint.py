@@ -12,9 +12,24 @@ from __future__ import annotations
 import os
 from typing import Any, Dict, Optional, Tuple
 
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 CHECKPOINT_SUBDIR = "checkpoints"
+
+
+def _pack(tree: Any) -> Any:
+    """Orbax refuses zero-size arrays (MJX data has some, e.g. ``act`` for a model without
+    activations): store a one-element placeholder of the same dtype instead."""
+    return jax.tree.map(lambda x: np.zeros((1,), np.asarray(x).dtype) if np.size(x) == 0 else x, tree)
+
+
+def _unpack(restored: Any, target: Any) -> Any:
+    """Put the target's zero-size arrays back in place of the placeholders."""
+    if target is None:
+        return restored
+    return jax.tree.map(lambda r, t: t if np.size(t) == 0 else r, restored, target)
 
 
 def make_manager(directory: str, max_to_keep: Optional[int] = 3,
@@ -34,7 +49,7 @@ def make_manager(directory: str, max_to_keep: Optional[int] = 3,
 def save_checkpoint(manager: ocp.CheckpointManager, step: int, state: Any,
                     meta: Dict[str, Any]) -> None:
     """Save ``state`` (any pytree of arrays) and JSON ``meta`` as ``step``; blocks until done."""
-    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)),
                                                meta=ocp.args.JsonSave(meta)))
     manager.wait_until_finished()
 
@@ -42,14 +57,14 @@ def save_checkpoint(manager: ocp.CheckpointManager, step: int, state: Any,
 def _restore(manager: ocp.CheckpointManager, step: int, target: Any) -> Tuple[Any, Dict]:
     where = os.path.join(str(manager.directory), str(step))
     try:
-        state_arg = ocp.args.StandardRestore(target) if target is not None else ocp.args.StandardRestore()
+        state_arg = ocp.args.StandardRestore(_pack(target)) if target is not None else ocp.args.StandardRestore()
         out = manager.restore(step, args=ocp.args.Composite(state=state_arg,
                                                             meta=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises many types for damaged files
         raise ValueError(
             f"checkpoint {where} is corrupt or does not match the expected TrainState "
             f"structure ({type(e).__name__}: {e}). Delete it to fall back to an older one.") from e
-    return out["state"], dict(out["meta"] or {})
+    return _unpack(out["state"], target), dict(out["meta"] or {})
 
 
 def latest_step(directory: str) -> Optional[int]:
