@@ -172,7 +172,8 @@ def test_push_changes_base_velocity(env, fns):
     pushed = step_nr(s.replace(step_count=jnp.int32(at)), jnp.zeros(3))
     plain = step_nr(s.replace(step_count=jnp.int32(at + 1)), jnp.zeros(3))
     dv = np.asarray(pushed.info["base_lin_vel_world"]) - np.asarray(plain.info["base_lin_vel_world"])
-    np.testing.assert_allclose(dv, [0.4, 0.0, 0.0], atol=2e-3)
+    yaw = float(plain.info["base_rpy"][2])  # the push is given in the heading (yaw) frame
+    np.testing.assert_allclose(dv, [0.4 * math.cos(yaw), 0.4 * math.sin(yaw), 0.0], atol=2e-3)
     assert float(pushed.metrics["pushed"]) == 1.0 and float(plain.metrics["pushed"]) == 0.0
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from typing import Any, Dict, List
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 OBS_KEYS = ("state", "history", "privileged_state", "estimator_target")

@@ -28,7 +28,7 @@ from omega.agents.losses import masked_mean, total_loss
 from omega.agents.networks import Networks, init_params, make_networks
 from omega.agents.normalization import ObsStats, init_obs_stats, update_obs_stats
 from omega.agents.rollout import EpisodeTracker, make_rollout
-from omega.agents.types import Batch, Transition
+from omega.agents.types import Batch
 from omega.agents.variants import variant_array
 
 Metrics = Dict[str, jax.Array]

@@ -91,7 +91,7 @@ class PushConfig:
     random_interval_s: float = 4.0  # chosen: mean time between random kicks (0 = none)
     random_max_m_s: float = 0.3  # chosen: each horizontal component uniform in ±this
     scheduled_time_s: float = -1.0  # < 0: no scheduled push
-    scheduled_velocity_m_s: tuple = (0.0, 0.0, 0.0)  # world frame added to the base velocity
+    scheduled_velocity_m_s: tuple = (0.0, 0.0, 0.0)  # yaw (heading) frame, added to the base velocity
 
 
 @dataclasses.dataclass(frozen=True)

@@ -354,7 +354,12 @@ class HopperEnv:
             dv = dv + jnp.where(hit, kick * jnp.array([1.0, 1.0, 0.0]), 0.0)
         if pc.scheduled_time_s >= 0:
             at = jnp.int32(round(pc.scheduled_time_s / cfg.control_dt))
-            dv = dv + jnp.where(t_step == at, jnp.asarray(pc.scheduled_velocity_m_s, jnp.float32), 0.0)
+            _, quat, _, _ = self.base_pose(data.qpos, data.qvel)
+            yaw = _quat_to_rpy(quat)[2]
+            cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+            v = jnp.asarray(pc.scheduled_velocity_m_s, jnp.float32)  # yaw frame → world
+            v_world = jnp.stack([cy * v[0] - sy * v[1], sy * v[0] + cy * v[1], v[2]])
+            dv = dv + jnp.where(t_step == at, v_world, 0.0)
         if self.index.planar:
             dv = dv * jnp.array([1.0, 0.0, 1.0])
             qvel = data.qvel.at[self.index.base_qvel[0]].add(dv[0]).at[self.index.base_qvel[1]].add(dv[2])

@@ -1,0 +1,139 @@
+"""Push recovery (the paper's simulation figure): the proposed policy commanded at 0.2 m/s forward
+with T = 0.4 s, a +0.4 m/s push on the base linear velocity at t = 5.7 s.
+
+    python -m experiments.perturbation --policy runs/ablation [--out runs/perturbation]
+
+Plots the template joint positions and the estimated against the true base velocity, and reports
+the recovery time. Definition (docs/results.md): the speed error |v_x − v_cmd| and the phase
+schedule error (contact ≠ scheduled stance) are averaged over each hop period T; the pre-push band
+is mean + 2·std of these period averages over the 3 s before the push; the robot has recovered at
+the first period end after the push from which every later period stays inside both bands.
+"""
+
+from __future__ import annotations
+
+from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
+
+cpu_safe_xla_flags()
+
+import argparse  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from omega.agents import checkpoint as ckpt  # noqa: E402
+from omega.agents.train import make_trainer  # noqa: E402
+from omega.evaluation import make_evaluator, make_policy  # noqa: E402
+from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
+from omega.physics.env import HopperEnv  # noqa: E402
+from experiments.common import PRESETS, init_sweep, run_slice, train_config, training_env, write_json  # noqa: E402
+
+# The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
+PAPER_COMMAND_M_S = (0.2, 0.0)
+PAPER_PERIOD_S = 0.4
+PAPER_PUSH_TIME_S = 5.7
+PAPER_PUSH_M_S = 0.4
+PRE_PUSH_WINDOW_S = 3.0  # chosen: band estimated from the 3 s before the push
+BAND_SIGMAS = 2.0  # chosen
+
+
+def recovery_time(t, speed_err, sched_err, period, push_t, alive=None):
+    """Recovery time [s] after ``push_t`` by the band definition in the module docstring
+    (NaN if it never recovers within the trace; a period in which the robot has fallen is never
+    inside the band)."""
+    n_per = int(round(period / (t[1] - t[0])))
+    m = len(t) // n_per
+    tt = t[: m * n_per].reshape(m, n_per)[:, -1]
+    se = speed_err[: m * n_per].reshape(m, n_per).mean(1)
+    pe = sched_err[: m * n_per].reshape(m, n_per).mean(1)
+    pre = (tt <= push_t) & (tt > push_t - PRE_PUSH_WINDOW_S)
+    if pre.sum() < 2:
+        return float("nan")
+    band_s = se[pre].mean() + BAND_SIGMAS * se[pre].std() + 1e-3
+    band_p = pe[pre].mean() + BAND_SIGMAS * pe[pre].std() + 1e-3
+    inside = (se <= band_s) & (pe <= band_p)
+    if alive is not None:
+        inside &= alive[: m * n_per].reshape(m, n_per).min(1) > 0
+    after = np.where(tt > push_t)[0]
+    for k in after:
+        if inside[k:].all():
+            return float(tt[k] - push_t)
+    return float("nan")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", default="runs/ablation", help="an ablation output folder (uses its proposed seed-0 run)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with")
+    p.add_argument("--envs", type=int, default=None, help="envs per run the policy was trained with (if not the preset's)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per variant of that ablation run (if not the preset's)")
+    p.add_argument("--out", default="runs/perturbation", help="output folder")
+    p.add_argument("--seconds", type=float, default=10.0, help="episode length [s]")
+    a = p.parse_args(argv)
+    enable_compilation_cache()
+    preset = dict(PRESETS[a.preset])
+    if a.envs:
+        preset["num_envs"] = a.envs
+    if a.seeds:
+        preset["seeds"] = a.seeds
+    from experiments.common import run_list
+    from omega.agents.variants import VARIANTS
+
+    runs = run_list(list(VARIANTS), preset["seeds"])
+    trainer = make_trainer(train_config(preset), training_env(preset))
+    target = init_sweep(trainer, runs)
+    path = Path(a.policy) / "train"
+    state, meta = ckpt.load_checkpoint(str(path), target)  # clear error if missing or mismatched
+    run = run_slice(state, runs.index(("proposed", 0)))
+    env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
+        random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))
+    policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
+    steps = int(round(a.seconds * env.config.policy_hz))
+    evaluate = jax.jit(make_evaluator(env, policy, steps, record=True))
+    # The push is along world x; start with yaw 0 so that "forward" is world x.
+    res = evaluate(run.params, run.obs_stats, run.variant, jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), jax.random.PRNGKey(0))
+    tr = {k: np.asarray(v) for k, v in res["trace"].items()}
+    t = tr["t"]
+    speed_err = np.abs(tr["base_lin_vel"][:, 0] - PAPER_COMMAND_M_S[0])
+    stance = tr["phase"] < 0
+    sched_err = (stance != (tr["contact"] > 0)).astype(float)
+    rec = recovery_time(t, speed_err, sched_err, PAPER_PERIOD_S, PAPER_PUSH_TIME_S, tr["alive"])
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    survived = bool(res["survived"])
+    write_json(out / "perturbation.json", {"recovery_time_s": rec, "survived": survived, "paper_recovery_s": 2.0,
+                                           "command": PAPER_COMMAND_M_S, "period": PAPER_PERIOD_S, "push_time": PAPER_PUSH_TIME_S,
+                                           "push": PAPER_PUSH_M_S, "checkpoint": meta})
+    np.savez(out / "trace.npz", **tr)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for i, name in enumerate(("roll [rad]", "pitch [rad]", "length [m]")):
+        ax[0].plot(t, tr["q_serial"][:, i], label=name)
+    ax[0].set_ylabel("template joints")
+    ax[0].legend(loc="upper right", fontsize=8)
+    for i, c in enumerate("xyz"):
+        ax[1].plot(t, tr["base_lin_vel"][:, i], label=f"true v_{c}", color=f"C{i}")
+        ax[1].plot(t, tr["velocity_estimate"][:, i], "--", label=f"estimated v_{c}", color=f"C{i}")
+    ax[1].set_ylabel("base velocity [m/s]")
+    ax[1].legend(loc="upper right", fontsize=8, ncol=2)
+    ax[2].plot(t, tr["contact"], label="contact")
+    ax[2].plot(t, stance.astype(float) * 0.9, label="scheduled stance", alpha=0.6)
+    ax[2].set_ylabel("contact")
+    ax[2].set_xlabel("time [s]")
+    for x in ax:
+        x.axvline(PAPER_PUSH_TIME_S, color="k", ls=":")
+        if np.isfinite(rec):
+            x.axvline(PAPER_PUSH_TIME_S + rec, color="g", ls=":")
+    fig.suptitle(f"Push +{PAPER_PUSH_M_S} m/s at {PAPER_PUSH_TIME_S} s; recovery {rec:.2f} s (paper ≈ 2.0 s)")
+    fig.savefig(out / "perturbation.png", dpi=120, bbox_inches="tight")
+    print(f"[perturbation] survived={survived} recovery_time={rec:.2f} s; wrote {out}/perturbation.png, perturbation.json, trace.npz")
+
+
+if __name__ == "__main__":
+    main()
