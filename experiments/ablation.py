@@ -86,7 +86,8 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
         names = list(per_variant)
         vals = np.stack([per_variant[n][metric] for n in names])
         lo, hi = vrange or (float(np.nanmin(vals)), float(np.nanmax(vals)))
-        fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+        fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 3.8), squeeze=False)
+        fig.subplots_adjust(wspace=0.35)
         for ax, name, v in zip(axes[0], names, vals):
             im = ax.imshow(v, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
             ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])

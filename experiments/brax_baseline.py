@@ -50,7 +50,10 @@ def _install_jax_shims() -> None:
 
     Semantics of the removed function: a pytree whose leaves get a new leading axis of
     ``len(devices)`` with one copy per device, laid out for ``jax.pmap``. ``pmap`` of the
-    identity with ``in_axes=None`` on the value produces exactly that.
+    identity with ``in_axes=None`` on the value produces exactly that. The pmap axis must carry
+    brax's pmap axis name ('i'): JAX 0.10's pmap keys its cache on the input sharding's mesh,
+    and an input laid out on a differently named axis makes the second ``training_epoch`` call
+    compile again (seen: a second 1-2 s lowering, or a full compile without the cache).
     """
     if hasattr(jax, "device_put_replicated"):
         return
@@ -58,20 +61,23 @@ def _install_jax_shims() -> None:
     def device_put_replicated(x, devices):
         devices = list(devices)
         n = len(devices)
-        return jax.pmap(lambda _, v: v, in_axes=(0, None), devices=devices)(
-            jnp.arange(n), x)
+        return jax.pmap(lambda _, v: v, in_axes=(0, None), axis_name=_PMAP_AXIS_NAME,
+                        devices=devices)(jnp.arange(n), x)
 
     jax.device_put_replicated = device_put_replicated
 
 
+_PMAP_AXIS_NAME = "i"  # brax.training.agents.ppo.train._PMAP_AXIS_NAME (checked below)
 _install_jax_shims()
 
-from brax.envs.base import Env, State  # noqa: E402
+from brax.envs.base import Env, State, Wrapper  # noqa: E402
 from brax.envs.wrappers.training import VmapWrapper  # noqa: E402
 from brax.training.agents.ppo import networks as ppo_networks  # noqa: E402
 from brax.training.agents.ppo import train as ppo  # noqa: E402
 
 from omega.physics.config import EnvConfig  # noqa: E402
+
+assert getattr(ppo, "_PMAP_AXIS_NAME", _PMAP_AXIS_NAME) == _PMAP_AXIS_NAME
 from omega.physics.env import HopperEnv  # noqa: E402
 
 OBS_MODES = ("state", "history", "asymmetric")
@@ -137,13 +143,40 @@ class BraxHopperEnv(Env):
         return self._wrap(s, info)
 
 
+class FreshEpisodeWrapper(Wrapper):
+    """Episode bookkeeping for an env that resets itself (``--reset fresh``): the fields brax's
+    PPO reads ('truncation' comes from the env; 'steps', 'episode_done', 'episode_metrics' as
+    brax's EpisodeWrapper keeps them), without forcing a time limit or resetting."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        z = jnp.zeros(rng.shape[:-1])
+        state.info["steps"] = z
+        state.info["episode_done"] = z
+        state.info["episode_metrics"] = {"sum_reward": z, "length": z, **{k: z for k in state.metrics}}
+        return state
+
+    def step(self, state: State, action: jax.Array) -> State:
+        keep = 1.0 - state.info["episode_done"]
+        nstate = self.env.step(state, action)
+        em = {k: v * keep for k, v in state.info["episode_metrics"].items()}
+        em["sum_reward"] = em["sum_reward"] + nstate.reward
+        em["length"] = em["length"] + 1.0
+        for k, v in nstate.metrics.items():
+            em[k] = em[k] + v
+        nstate.info["steps"] = state.info["steps"] * keep + 1.0
+        nstate.info["episode_done"] = nstate.done
+        nstate.info["episode_metrics"] = em
+        return nstate
+
+
 def fresh_reset_wrap(env, episode_length=None, action_repeat=1, randomization_fn=None):
-    """brax ``wrap_env_fn`` for ``--reset fresh``: only vmap (the env resets itself and reports
-    its own truncation)."""
+    """brax ``wrap_env_fn`` for ``--reset fresh``: vmap and episode bookkeeping only (the env
+    resets itself, with a new random episode, and reports its own truncation)."""
     del episode_length, randomization_fn
     if action_repeat != 1:
         raise ValueError("action_repeat must be 1")
-    return VmapWrapper(env)
+    return FreshEpisodeWrapper(VmapWrapper(env))
 
 
 def run(num_envs: int, timesteps: int, epochs: int = 3, num_steps: int = 24, num_minibatches: int = 4,
@@ -220,7 +253,7 @@ def main(argv=None) -> dict:
     p.add_argument("--planar", action="store_true")
     p.add_argument("--hidden", default="512,256,128", help="policy and value MLP sizes")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="results/brax_baseline.json")
+    p.add_argument("--out", default="runs/brax_baseline.json", help="JSON output path")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     args = p.parse_args(argv)
     if args.epochs < 2:

@@ -56,7 +56,8 @@ def _child() -> dict:
     assert jax.device_count() == NUM_DEVICES, jax.devices()
     t0 = time.perf_counter()
     cfg = small_config(num_envs=32, num_steps=16, iterations_per_chunk=2)
-    trainer = make_trainer(cfg, ToyHopEnv(nonfinite_prob=1e-3))
+    env = ToyHopEnv(nonfinite_prob=1e-3)
+    trainer = make_trainer(cfg, env)
     chunks = 2
     runs = [(0, "proposed"), (1, "estimation_only")]
 
@@ -84,23 +85,35 @@ def _child() -> dict:
         axis = 1 if jax.tree.leaves(ms[0])[0].ndim > 1 else 0
         return jax.device_get(state), {k: np.concatenate([m[k] for m in ms], axis=axis) for k in ms[0]}
 
+    tick = [time.perf_counter()]
+    timings = {}
+
+    def lap(name):
+        now = time.perf_counter()
+        timings[name] = round(now - tick[0], 1)
+        tick[0] = now
+
     # single device
     dev0 = jax.devices()[0]
     init = jax.jit(trainer.init, compiler_options=FAST_COMPILE)
     single_chunk = jax.jit(trainer.train_chunk, compiler_options=FAST_COMPILE)
     init_states = [jax.device_put(init(jax.random.PRNGKey(s), VARIANTS[v]), dev0) for s, v in runs]
     single = [train(single_chunk, s) for s in init_states]
+    lap("single")
 
     out = {}
     # environments sharded over 4 devices
     mesh = sharding.make_mesh()
     assert dict(mesh.shape) == {"runs": 1, "envs": NUM_DEVICES}
+    # The plain trainer, or with the minibatch-sharding hook once make_trainer has it.
+    trainer = sharding.make_sharded_trainer(cfg, env, mesh)
     sh_init = sharding.make_sharded_init(trainer, mesh, compiler_options=FAST_COMPILE)
     s0 = sh_init(jax.random.PRNGKey(runs[0][0]), runs[0][1])
     assert s0.env_state.pos.sharding.spec == P("envs"), s0.env_state.pos.sharding
     assert len(s0.env_state.pos.addressable_shards) == NUM_DEVICES
     assert s0.env_state.pos.addressable_shards[0].data.shape[0] == cfg.num_envs // NUM_DEVICES
     out["init_envs4"] = worst(s0, jax.device_get(init_states[0]))
+    lap("sharded_init")
     chunk = sharding.make_sharded_train_chunk(trainer, mesh, compiler_options=FAST_COMPILE)
     state1, m1 = chunk(sharding.shard_state(jax.device_get(init_states[0]), mesh))
     assert state1.tracker.ret.sharding.spec == P("envs")
@@ -109,10 +122,25 @@ def _child() -> dict:
     st, ms = train(chunk, s0)
     out["state_envs4"] = worst(st, single[0][0])
     out["metrics_envs4"] = worst(ms, single[0][1])
+    lap("envs4")
+
+    # the host driver checkpoints and resumes a sharded state as is
+    import tempfile
+
+    from omega.agents.runner import run_training
+
+    with tempfile.TemporaryDirectory() as d:
+        quiet = lambda *a: None  # noqa: E731
+        run_training(chunk, s0, 1, d, tensorboard=False, print_fn=quiet)
+        resumed, _ = run_training(chunk, s0, chunks, d, tensorboard=False, print_fn=quiet)
+    assert resumed.env_state.pos.sharding.spec == P("envs"), resumed.env_state.pos.sharding
+    out["state_envs4_resumed"] = worst(jax.device_get(resumed), single[0][0])
+    lap("run_training")
 
     # sweep of 2 runs over "runs", each run's environments over "envs"
     mesh22 = sharding.make_mesh(runs=2)
     assert dict(mesh22.shape) == {"runs": 2, "envs": 2}
+    trainer = sharding.make_sharded_trainer(cfg, env, mesh22)
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *jax.device_get(init_states))
     stacked = sharding.shard_state(stacked, mesh22, stacked=True)
     assert stacked.env_state.pos.sharding.spec == P("runs", "envs")
@@ -124,6 +152,7 @@ def _child() -> dict:
         out[f"state_sweep_run{i}"] = worst(pick(st), single[i][0])
         out[f"metrics_sweep_run{i}"] = worst(pick(ms), single[i][1])
 
+    lap("sweep")
     # indivisible env batch is rejected before compiling
     bad = make_trainer(small_config(num_envs=30, num_steps=16), ToyHopEnv())
     try:
@@ -133,6 +162,7 @@ def _child() -> dict:
         out["indivisible_rejected"] = True
     out["episodes_finished"] = float(np.sum(single[0][1]["episodes_finished"]))
     out["seconds"] = time.perf_counter() - t0
+    out["timings"] = timings
     return out
 
 
@@ -150,7 +180,7 @@ def test_sharded_training_matches_single_device():
     assert res["indivisible_rejected"]
     assert res["episodes_finished"] > 0  # episodes ended (failure/timeout/NaN paths exercised)
     errs = {k: v for k, v in res.items() if k.startswith(("init_", "state_", "metrics_"))}
-    assert len(errs) == 7
+    assert len(errs) == 8
     for k, v in errs.items():
         assert v <= 1.0, (k, v, res)
 

@@ -2,40 +2,43 @@
 
 The single-device program of :func:`omega.agents.train.make_trainer` is run unchanged under
 ``jax.jit`` with *sharded inputs*: the environment batch (``TrainState.env_state`` and
-``TrainState.tracker``, leading axis ``num_envs``) is split across the mesh axis ``"envs"``,
+``TrainState.tracker``, leading axis ``num_envs``) is split across the mesh axis ``"envs"``;
 everything else (parameters, optimiser states, observation statistics, PRNG key, learning
-rate) is replicated. XLA's SPMD partitioner then
+rate, variant) is replicated. XLA's SPMD partitioner then
 
 * steps each device's slice of the environments (the MJX physics, which dominates the cost)
-  and evaluates the policy on it without any communication,
-* turns every reduction over the batch (advantage normalisation, the masked means of the
-  losses, hence the gradients, and the observation statistics) into an all-reduce, i.e. the
-  gradients are averaged across devices and every device applies the same Adam update to its
-  replica of the parameters,
-* moves transitions between devices where the program needs them elsewhere (the minibatch
-  permutation over the whole batch).
+  and evaluates the policy on it with no communication;
+* all-reduces the batch statistics (advantage normalisation, observation statistics);
+* for the PPO updates: with the plain trainer it all-gathers the rollout batch (the
+  minibatch permutation mixes all environments) and every device computes every minibatch
+  gradient redundantly; with the ``batch_constraint`` hook (:func:`make_sharded_trainer`,
+  docs/multi_device.md) each device computes the loss and gradient of its share of every
+  minibatch and the gradient (a masked mean) is all-reduced, i.e. averaged across devices.
+  Either way every device applies the same update to its replica of the parameters.
 
 Because the partitioned program *is* the single-device program, a sharded run gives the
 single-device result for the same seeds up to float rounding (reduction order of the
 all-reduces and of the partitioned matmuls); ``jax_threefry_partitionable`` (the default since
-JAX 0.5) makes the random numbers independent of the sharding.
+JAX 0.5) makes the random numbers independent of the sharding. tests/test_sharding.py checks
+this on 4 virtual CPU devices.
 
-A sweep of independent runs (seeds × variants, stacked along a leading run axis as by
-``experiments.common.init_sweep``) can also be split over a mesh axis ``"runs"``: with
-``stacked=True`` the chunk is ``vmap(train_chunk)`` and its run axis is sharded over ``"runs"``
-(no communication between runs) while each run's environments are sharded over ``"envs"``.
+A sweep of independent runs (seeds x variants, stacked along a leading run axis as by
+``experiments.common.init_sweep``) can also be split over the mesh axis ``"runs"``: with
+``stacked=True`` the chunk is ``vmap(train_chunk)`` with its run axis sharded over ``"runs"``
+(no communication between runs) and each run's environments sharded over ``"envs"``.
 
 API::
 
-    mesh = make_mesh()                                  # all devices on "envs"
-    init = make_sharded_init(trainer, mesh)             # init(key, variant) -> sharded state
-    chunk = make_sharded_train_chunk(trainer, mesh)     # chunk(state) -> (state, metrics)
-    state = init(jax.random.PRNGKey(0), "proposed")     # or shard_state(state, mesh)
-    state, metrics = chunk(state)
+    mesh = make_mesh()                                   # all devices on "envs"
+    trainer = make_sharded_trainer(config, env, mesh)    # = make_trainer (+ hook if available)
+    init = make_sharded_init(trainer, mesh)              # init(key, variant) -> sharded state
+    chunk = make_sharded_train_chunk(trainer, mesh)      # chunk(state) -> (state, metrics)
+    state = init(jax.random.PRNGKey(0), "proposed")      # or shard_state(host_state, mesh)
+    state, metrics = chunk(state)                        # metrics replicated
 
-Multi-host: call ``jax.distributed.initialize()`` in every process before building the mesh;
-``make_mesh()`` then spans all processes' devices and the same code runs in every process
-(see docs/multi_device.md). Metrics are returned replicated, so every process can read them.
+Multi-host: call ``jax.distributed.initialize()`` in every process before anything else
+touches JAX; ``make_mesh()`` then spans all processes' devices and the same code runs in
+every process (see docs/multi_device.md).
 """
 
 from __future__ import annotations
@@ -180,7 +183,9 @@ def make_sharded_train_chunk(trainer, mesh: Mesh, stacked: bool = False,
     if stacked:
         num_runs = mesh.shape[RUNS] if num_runs is None else num_runs
         _check_divisible(num_runs, mesh, RUNS, "num_runs")
-        fn = jax.vmap(trainer.train_chunk)
+        # spmd_axis_name: sharding constraints inside the chunk (batch_constraint) get the run
+        # axis prepended, so runs stay split over "runs".
+        fn = jax.vmap(trainer.train_chunk, spmd_axis_name=RUNS)
         abstract = _stack_abstract(abstract, num_runs)
     sh = state_sharding(abstract, mesh, stacked)
     replicated = NamedSharding(mesh, P())
@@ -188,7 +193,59 @@ def make_sharded_train_chunk(trainer, mesh: Mesh, stacked: bool = False,
                    donate_argnums=(0,) if donate else (), compiler_options=compiler_options)
 
 
+def batch_constraint(mesh: Mesh) -> Callable[[Any, int], Any]:
+    """``constrain(tree, axis)``: pin the sample axis ``axis`` of every leaf of a batch pytree
+    to the mesh axis ``"envs"`` (``jax.lax.with_sharding_constraint``).
+
+    Meant for a trainer hook applied to the minibatches after the permutation (see
+    docs/multi_device.md): without it XLA gathers the whole rollout batch onto every device and
+    each device computes every minibatch gradient redundantly (correct, but only the rollout is
+    parallel); with it each device computes the loss and gradient of its share of each
+    minibatch and the masked means become all-reduces (gradient averaging across devices).
+    Leaves whose ``axis`` is not divisible by the mesh axis are left unconstrained.
+    """
+    size = mesh.shape[ENVS]
+
+    def constrain(tree, axis: int):
+        def one(x):
+            if x.ndim <= axis or x.shape[axis] % size:
+                return x
+            spec = P(*([None] * axis + [ENVS]))
+            return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+        return jax.tree.map(one, tree)
+
+    return constrain
+
+
+def make_sharded_trainer(config, env, mesh: Mesh):
+    """``make_trainer(config, env)`` with the minibatch sharding hook when the trainer has it.
+
+    If ``omega.agents.train.make_trainer`` accepts ``batch_constraint`` (the hook proposed in
+    docs/multi_device.md), the trainer is built with :func:`batch_constraint` for ``mesh``, so
+    that the SGD phase is data-parallel too; otherwise the plain trainer is returned (the
+    rollout is still sharded, the SGD runs replicated). Either way the result equals the
+    single-device trainer's up to float rounding.
+    """
+    import inspect
+
+    from omega.agents.train import make_trainer
+
+    if "batch_constraint" in inspect.signature(make_trainer).parameters:
+        return make_trainer(config, env, batch_constraint=batch_constraint(mesh))
+    return make_trainer(config, env)
+
+
 def gather_state(state: Any) -> Any:
-    """Host (numpy) copy of a sharded state, e.g. for comparison or a single-device restart.
-    Multi-process: needs a fully addressable state; use orbax to checkpoint sharded states."""
-    return jax.device_get(state)
+    """Host (numpy) copy of a sharded state (e.g. for comparison or a single-device restart).
+
+    Multi-process: arrays that span other processes are all-gathered
+    (``multihost_utils.process_allgather``; every process must call this). To checkpoint a
+    sharded state, orbax can save it as is (each process writes its shards).
+    """
+    leaves = jax.tree.leaves(state)
+    if all(getattr(x, "is_fully_addressable", True) for x in leaves):
+        return jax.device_get(state)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(state, tiled=True)

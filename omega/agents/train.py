@@ -108,9 +108,15 @@ def adapt_learning_rate(lr: jax.Array, kl: jax.Array, desired_kl: float, factor:
     return jnp.clip(lr, min_lr, max_lr)
 
 
-def make_trainer(config: TrainConfig, env: Any) -> Trainer:
-    """Build init / train_chunk / train for an env with the documented interface."""
+def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Trainer:
+    """Build init / train_chunk / train for an env with the documented interface.
+
+    ``batch_constraint(tree, axis)``, optional: a sharding constraint applied to the minibatches
+    (axis 1 = samples), e.g. ``omega.agents.sharding.batch_constraint(mesh)``, so that each device
+    computes the gradient of its share of a minibatch (see docs/multi_device.md).
+    """
     config.validate()
+    constrain = batch_constraint or (lambda tree, axis: tree)
     ppo, est = config.ppo, config.estimator
     nets = make_networks(config.network, env.observation_size, env.privileged_size,
                          env.history_len, env.action_size)
@@ -177,6 +183,7 @@ def make_trainer(config: TrainConfig, env: Any) -> Trainer:
             perm = jax.random.permutation(k_perm, B)
             mbs = jax.tree_util.tree_map(
                 lambda x: jnp.take(x, perm, axis=0).reshape((M, B // M) + x.shape[1:]), flat)
+            mbs = constrain(mbs, 1)
             return jax.lax.scan(sgd_step, carry, (mbs, jax.random.split(k_mb, M)))
 
         carry = (state.params, state.policy_opt_state, state.estimator_opt_state,

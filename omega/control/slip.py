@@ -78,8 +78,17 @@ class SlipConfig:
     rest_length_m: float = 0.46  # ref: L0
     stiffness_n_m: float = 800.0  # ref: k
     damping_n_s_m: float = 10.0  # ref: c
+    # flight: the MATLAB leg is massless and sits at L0; here the leg has mass (~0.2 kg at the
+    # foot) and the torque command is delayed by up to 2 PD periods (10 ms), with which the ref
+    # spring (k 800, c 10) on the light leg is at its stability limit (oscillates, false touchdowns).
+    # Chosen: a softer, better damped length hold in flight (phase margin ~30° at 10 ms delay).
+    flight_length_kp_n_m: float = 300.0  # chosen
+    flight_length_kd_n_s_m: float = 12.0  # chosen
     # energy pumping in the extension half of stance (ref: gain 5, apex 0.55 m)
-    pump_gain_n_per_j: float = 5.0  # ref: "gain 5"; read as N of leg force per J of energy error
+    # ref: "gain 5" [N of leg force per J of energy error] (the MATLAB model is lossless apart from
+    # the floor); chosen 30 here: with 5 the virtual damper and the leg's touchdown losses win and
+    # the robot stops hopping after 2 hops (measured, see tests/test_slip.py and the report)
+    pump_gain_n_per_j: float = 30.0
     apex_height_m: float = 0.55  # ref: desired apex height (hip above the ground)
     max_pump_force_n: float = 60.0  # chosen: bound on |pumping force|
     # attitude PD through hip torques in stance (ref)
@@ -133,11 +142,12 @@ class SlipState:
     rng: jnp.ndarray
 
 
-def slip_init(key: jnp.ndarray, cfg: SlipConfig = SlipConfig()) -> SlipState:
-    """Initial controller state: in flight, at rest, holding the start point."""
+def slip_init(key: jnp.ndarray, cfg: SlipConfig = SlipConfig(), standing: bool = False) -> SlipState:
+    """Initial controller state: at rest, holding the start point; in flight (the env's reset drops
+    the robot from a few cm), or in stance with ``standing`` (foot on the ground at the start)."""
     z3 = jnp.zeros(3)
     return SlipState(
-        stance=jnp.float32(0.0), phase_time=jnp.float32(0.0), time=jnp.float32(0.0), vel=z3,
+        stance=jnp.float32(1.0 if standing else 0.0), phase_time=jnp.float32(0.0), time=jnp.float32(0.0), vel=z3,
         height=jnp.float32(cfg.apex_height_m), pos=z3, hold=z3,
         stance_duration=jnp.float32(cfg.spring_stance_s), hops=jnp.int32(0),
         apex=jnp.float32(0.0), v_des=jnp.zeros(2), tau_cmd=z3, force=z3,
@@ -216,7 +226,10 @@ def slip_control(cfg: SlipConfig, st: SlipState, q, qd, rpy, omega, command, dt)
 
     # ---- state machine
     stance = st.stance > 0.5
-    touchdown = (~stance) & (compression > cfg.touchdown_compression_m) & (st.phase_time >= cfg.min_flight_s)
+    # touchdown only while the (ballistic) estimate says the hip is descending: the leg's own
+    # rebound after lift-off also compresses it briefly
+    touchdown = ((~stance) & (compression > cfg.touchdown_compression_m) & (st.phase_time >= cfg.min_flight_s)
+                 & (st.vel[2] < 0.0))
     liftoff = stance & (compression < cfg.liftoff_compression_m) & (l_dot > 0.0) & (st.phase_time >= cfg.min_stance_s)
     new_stance = jnp.where(touchdown, True, jnp.where(liftoff, False, stance))
     beta = cfg.stance_duration_filter
@@ -246,11 +259,12 @@ def slip_control(cfg: SlipConfig, st: SlipState, q, qd, rpy, omega, command, dt)
     v_des = jnp.clip(v_des, -cfg.max_speed_m_s, cfg.max_speed_m_s)
 
     # ---- leg spring and energy pumping (along the leg)
-    f_spring = k * compression - c * l_dot
+    f_spring = jnp.where(new_stance, k * compression - c * l_dot,
+                         cfg.flight_length_kp_n_m * compression - cfg.flight_length_kd_n_s_m * l_dot)
     energy = 0.5 * m * jnp.sum(vel**2) + m * g * height + 0.5 * k * jnp.maximum(compression, 0.0) ** 2
     energy_des = m * g * cfg.apex_height_m + 0.5 * m * jnp.sum(v_des**2)
     pump = jnp.clip(cfg.pump_gain_n_per_j * (energy_des - energy), -cfg.max_pump_force_n, cfg.max_pump_force_n)
-    pump = jnp.where(new_stance & (l_dot > 0.0), pump, 0.0)
+    pump = jnp.where(new_stance & (l_dot > 0.0) & (compression > 0.0), pump, 0.0)
     f_axial = (f_spring + pump) * u
 
     # ---- stance: attitude PD as a hip torque on the body, τ_body = −p × F  ⇒  F = p × τ_body / l²

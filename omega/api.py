@@ -1,0 +1,137 @@
+"""One-call access to a trained policy.
+
+    from omega.api import load_policy
+    policy, info = load_policy("runs/ablation", run=("proposed", 0))
+    action = policy(obs)          # obs: the env's observation dict; action: raw actor mean (3,)
+
+``policy`` is jitted (and can be jitted / vmapped again); it is
+:func:`omega.evaluation.make_policy` with the restored parameters, observation statistics and
+variant bound in. Only ``obs['state']`` (o_t) and ``obs['history']`` (H, obs) are read.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, Dict, Optional, Tuple, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omega.agents import checkpoint as ckpt
+from omega.agents.networks import init_params, make_networks
+from omega.agents.normalization import init_obs_stats
+from omega.agents.variants import VARIANTS
+from omega.evaluation import make_policy
+
+Run = Union[Tuple[str, int], int]
+
+
+def _checkpoint_root(path: str) -> str:
+    """An experiment output (``<out>/train/checkpoints``) or anything ``load_checkpoint`` takes."""
+    train = os.path.join(path, "train")
+    return train if os.path.isdir(os.path.join(train, ckpt.CHECKPOINT_SUBDIR)) else path
+
+
+def _run_index(variants: np.ndarray, run: Run, seeds: Optional[int]) -> int:
+    """Index of ``run`` along the checkpoint's run axis. Sweeps store runs in ``run_list`` order
+    (variants outer, seeds inner), so seed k of a variant is the k-th run carrying its mask."""
+    n = variants.shape[0]
+    if isinstance(run, (int, np.integer)):
+        if not 0 <= run < n:
+            raise IndexError(f"run index {run} out of range: the checkpoint holds {n} runs")
+        return int(run)
+    name, seed = run
+    if name not in VARIANTS:
+        raise KeyError(f"unknown variant {name!r}; known: {sorted(VARIANTS)}")
+    hits = [i for i in range(n) if np.array_equal(variants[i], VARIANTS[name])]
+    if seeds is not None and len(hits) != seeds:
+        raise ValueError(f"the checkpoint holds {len(hits)} runs of {name!r}, not seeds={seeds}")
+    if not 0 <= seed < len(hits):
+        raise KeyError(f"no run ({name!r}, seed {seed}) in the checkpoint: it holds {len(hits)} seed(s) of {name!r}")
+    return hits[seed]
+
+
+def load_policy(path: str, run: Run = ("proposed", 0), preset: str = "cpu", envs: Optional[int] = None,
+                seeds: Optional[int] = None) -> Tuple[Callable[[Dict[str, jax.Array]], jax.Array], Dict[str, Any]]:
+    """Restore one trained policy from a checkpoint.
+
+    Args:
+      path: an experiment output folder (``runs/ablation``, holding ``train/checkpoints``), a run
+        folder (holding ``checkpoints/``), a checkpoint folder or one step folder.
+      run: ``(variant name, seed)`` or a plain index along the checkpoint's run axis. A checkpoint of
+        a single (unbatched) TrainState holds one run; the variant name must then match its mask.
+      preset: the ``experiments.common.PRESETS`` entry the run was trained with; it fixes the training
+        config (network activation, observation normalisation and clip). Network sizes are read from
+        the checkpoint itself.
+      envs, seeds: optional checks that the checkpoint is the sweep you mean (environments per run,
+        seeds of ``run``'s variant); a mismatch raises ValueError.
+
+    Returns:
+      ``(policy_fn, info)``: ``policy_fn(obs_dict) -> raw action`` (jitted; any leading batch axes);
+      ``info`` has 'params', 'obs_stats', 'variant', 'networks', 'config' (TrainConfig), 'policy' (the
+      ``make_policy`` function: (params, obs_stats, variant, obs) -> (action, velocity, contact)),
+      'run_index', 'step', 'meta', 'path'.
+
+    Raises:
+      FileNotFoundError: no complete checkpoint under ``path``.
+      ValueError / KeyError / IndexError: the checkpoint doesn't hold the requested run.
+    """
+    from experiments.common import PRESETS, train_config  # experiments/ ships with the package
+
+    if preset not in PRESETS:
+        raise KeyError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    config = train_config(dict(PRESETS[preset], **({"num_envs": envs} if envs else {})))
+    root = _checkpoint_root(os.path.abspath(path))
+    try:
+        raw, meta = ckpt.load_checkpoint(root)  # raw pytree: no target needed, so no env is built
+    except FileNotFoundError as e:
+        raise FileNotFoundError(
+            f"no trained policy at {path!r}: {e}. Expected an experiment output folder with train/checkpoints/ "
+            f"(e.g. after `python -m experiments.ablation --out {path}`), a run folder or a checkpoint folder.") from e
+
+    variants = np.asarray(raw["variant"], np.float32)
+    batched = variants.ndim == 2
+    if batched:
+        idx = _run_index(variants, run, seeds)
+    else:
+        idx = None
+        if not isinstance(run, (int, np.integer)) and not np.array_equal(variants, VARIANTS[run[0]]):
+            raise ValueError(f"the checkpoint holds one run with variant mask {variants.tolist()}, not {run[0]!r}")
+    pick = (lambda x: jnp.asarray(np.asarray(x)[idx])) if batched else (lambda x: jnp.asarray(x))
+    if envs is not None:
+        n_env = np.asarray(raw["tracker"]["ret"]).shape[-1]
+        if n_env != envs:
+            raise ValueError(f"the checkpoint's runs have {n_env} environments, not envs={envs}")
+
+    params = jax.tree.map(pick, raw["params"])
+    st = raw["obs_stats"]
+    obs_size = int(np.shape(st["mean"]["state"])[-1])
+    priv_size = int(np.shape(st["mean"]["privileged_state"])[-1]) - obs_size
+    enc_in = int(np.shape(params["encoder"]["params"]["trunk"]["dense_0"]["kernel"])[0])
+    action_size = int(np.shape(params["actor"]["params"]["mean"]["kernel"])[-1])
+    nets = make_networks(config.network, obs_size, priv_size, enc_in // obs_size, action_size)
+    expected = jax.eval_shape(lambda: init_params(nets, jax.random.PRNGKey(0)))
+    got = jax.tree.map(lambda x: x.shape, params)
+    if jax.tree.map(lambda x: x.shape, expected) != got:
+        raise ValueError(f"the checkpoint's networks do not match preset {preset!r}'s network config "
+                         f"{config.network}")
+    obs_stats = init_obs_stats(obs_size, priv_size)
+    obs_stats = obs_stats.replace(
+        mean=jax.tree.map(pick, st["mean"]), std=jax.tree.map(pick, st["std"]),
+        summed_variance=jax.tree.map(pick, st["summed_variance"]),
+        count=type(obs_stats.count)(hi=pick(st["count"]["hi"]), lo=pick(st["count"]["lo"])),
+        std_eps=pick(st["std_eps"]))
+    variant = pick(raw["variant"])
+    policy = make_policy(nets, config.normalize_observations, config.obs_clip)
+
+    def policy_fn(obs: Dict[str, jax.Array]) -> jax.Array:
+        obs = dict(obs)
+        if "privileged_state" not in obs:  # not used by the actor; the robot has none
+            lead = jnp.shape(obs["state"])[:-1]
+            obs["privileged_state"] = jnp.zeros(lead + (obs_size + priv_size,), jnp.float32)
+        return policy(params, obs_stats, variant, obs)[0]
+
+    info = dict(params=params, obs_stats=obs_stats, variant=variant, networks=nets, config=config, policy=policy,
+                run_index=idx, step=meta.get("chunk"), meta=meta, path=root)
+    return jax.jit(policy_fn), info

@@ -1,0 +1,643 @@
+"""The deployment loop: what runs on the robot, with a simulation backend on the closed chain.
+
+The loop sees only what the robot has: motor angles (velocities by finite differences of the
+encoder angles, or the driver's reading), the IMU (orientation → roll/pitch/yaw, body-frame
+angular rate) and the clock. Per PD tick (500 Hz):
+
+1. read the sensors; safety checks (non-finite reading, tilt beyond ``max_tilt_rad``, a motor
+   beyond its range by more than ``joint_margin_rad``): a trip stops the loop for good, and from
+   then on only zero torques go out;
+2. every ``pd_hz / policy_hz`` ticks (50 Hz) build o_t exactly as
+   :class:`omega.physics.env.HopperEnv` does — [q^P, roll/pitch/yaw, body angular rate, cos φ,
+   sin φ, command v_x, v_y, period T, previous target] with φ = −2π + 4π·frac(t/T), t the time
+   since the loop started — push it into the H = 5 history (filled with o_0 at the start), call
+   the policy (a plain callable ``obs_dict -> raw action``) and map the raw action to motor
+   targets (:class:`TorqueMappingActions`: nominal + scale·a clipped to the motor range, the env's
+   ``motor_targets``);
+3. τ^P = Kp (a − q) − Kd q̇ on the measured motor state, clamped to the AK60-6 envelope at the
+   measured speed and to ``torque_limit_nm``; sent to the motors as is (no serial conversion).
+
+A backend (:class:`Backend`) reads the sensors, sends torques and advances time by one PD tick.
+:class:`StandInBackend` is the closed-chain MuJoCo model (:mod:`omega.physics.parallel_model`) with
+the motor and sensor model of :mod:`omega.deploy.motor_model`. A real robot's backend would talk
+to the CAN bus / encoder bridge / IMU and sleep until the next tick.
+
+The loop is NumPy only; :func:`load_checkpoint_policy` (JAX) adapts a trained omega checkpoint,
+and :class:`JointTargetActions` (omega.kin, JAX) serves the joint-target-mapping baseline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Callable, Dict, Optional, Protocol
+
+import numpy as np
+
+from omega.deploy.motor_model import MotorModel, MotorModelConfig, envelope_limit
+from omega.kin.geometry import DEFAULT_LEG, DEFAULT_TEMPLATE, MOTOR_MAX_RAD, MOTOR_MIN_RAD
+
+OBS_SIZE = 17  # o_t, as HopperEnv.observation_size
+PRIVILEGED_SIZE = 26  # HopperEnv.privileged_size (the policy adapter fills zeros; the actor ignores it)
+ACTION_SIZE = 3
+
+Policy = Callable[[Dict[str, np.ndarray]], np.ndarray]
+
+
+# --------------------------------------------------------------------------------------------
+# Orientation helpers (the env's conventions: quaternion w, x, y, z; Z-Y-X Euler angles)
+# --------------------------------------------------------------------------------------------
+
+
+def quat_to_rpy(q) -> np.ndarray:
+    """Roll, pitch, yaw [rad] of a unit quaternion (w, x, y, z), as HopperEnv computes them."""
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(min(1.0, max(-1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def rpy_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+def tilt_angle(rpy) -> float:
+    """Angle between the body z axis and the world z axis [rad] (HopperEnv's failure test)."""
+    return math.acos(max(-1.0, min(1.0, math.cos(rpy[0]) * math.cos(rpy[1]))))
+
+
+def gait_phase(t: float, period: float) -> float:
+    """φ = −2π + 4π·frac(t / T): −2π…0 stance, 0…2π swing (HopperEnv's phase)."""
+    return -2.0 * math.pi + 4.0 * math.pi * ((t / period) % 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Backend interface
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Sensors:
+    """One reading of everything the robot measures.
+
+    time_s: clock [s]; motor_pos: encoder angles (3,) [rad, omega convention]; motor_vel: the
+    driver's velocity (3,) [rad/s] or None; imu_quat: orientation (w, x, y, z) of the body in the
+    world (yaw relative to the IMU's start); imu_gyro: body-frame angular rate (3,) [rad/s].
+    """
+
+    time_s: float
+    motor_pos: np.ndarray
+    imu_quat: np.ndarray
+    imu_gyro: np.ndarray
+    motor_vel: Optional[np.ndarray] = None
+
+
+class Backend(Protocol):
+    """What the loop needs from a robot or a simulator."""
+
+    pd_dt: float  # one PD tick [s]
+
+    def read_sensors(self) -> Sensors: ...
+
+    def send_torques(self, tau: np.ndarray) -> None: ...
+
+    def step(self) -> None:
+        """Advance time by one PD tick (simulation: physics; robot: wait for the next tick)."""
+
+
+class StandInBackend:
+    """The closed-chain MuJoCo hopper as the robot: motor model between the loop and the physics.
+
+    Args:
+      planar: 2D mode (base x, z, pitch: the boom rig of the robot experiments) or a free base.
+      fixed_base: weld the base in place (bench test).
+      motor: the actuator and sensor imperfections (:class:`MotorModelConfig`).
+      timestep: physics step [s] (default: the model's recommended 2 ms); ``pd_dt`` must be a
+        whole multiple of it.
+      init_motor_rad: motor angles at reset (scalar or (3,)); the leg is assembled there.
+      init_height_m: foot sphere this far above the ground at reset (like HopperEnv).
+      init_pitch_rad, init_roll_rad: base attitude at reset.
+      base_z_m: overrides the base height at reset (e.g. for a fixed base in the air).
+    """
+
+    def __init__(self, planar: bool = True, fixed_base: bool = False, motor: MotorModelConfig = MotorModelConfig(),
+                 timestep: Optional[float] = None, pd_dt: float = 0.002, init_motor_rad=0.3,
+                 init_height_m: float = 0.05, init_pitch_rad: float = 0.0, init_roll_rad: float = 0.0,
+                 base_z_m: Optional[float] = None):
+        import mujoco
+
+        from omega.physics import parallel_model as pm
+
+        self._mj, self._pm = mujoco, pm
+        timestep = pm.RECOMMENDED_TIMESTEP_S if timestep is None else timestep
+        n = pd_dt / timestep
+        if abs(n - round(n)) > 1e-9 or round(n) < 1:
+            raise ValueError(f"pd_dt ({pd_dt}) must be a whole multiple of the physics timestep ({timestep})")
+        self.substeps, self.pd_dt, self.planar, self.fixed_base = int(round(n)), float(pd_dt), planar, fixed_base
+        from omega.kin import check_fk
+        from omega.physics import robot as rb
+
+        self.init_motor = np.broadcast_to(np.asarray(init_motor_rad, dtype=np.float64), (3,)).copy()
+        foot = check_fk(self.init_motor)
+        self.init_z = float(base_z_m) if base_z_m is not None else -float(foot[2]) + rb.FOOT_RADIUS_M + init_height_m
+        self.init_pitch, self.init_roll = init_pitch_rad, init_roll_rad
+        xml = pm.parallel_xml(timestep, planar)
+        if fixed_base:  # weld the base where reset puts it: the world seen from the base
+            if init_pitch_rad or init_roll_rad:
+                raise ValueError("fixed_base supports an upright base only")
+            xml = xml.replace("<equality>", f'<equality>\n    <weld body1="base" relpose="0 0 {-self.init_z:.12g} 1 0 0 0"/>')
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.index = pm.index_parallel_model(self.model, planar)
+        self.data = mujoco.MjData(self.model)
+        self.motor = MotorModel(motor)
+        self.reset()
+
+    # -- state
+    def reset(self) -> None:
+        m, d, ix = self.model, self.data, self.index
+        self._mj.mj_resetData(m, d)
+        z = self.init_z
+        if self.planar:
+            d.qpos[:] = self._pm.assembled_qpos(m, ix, self.init_motor, base_pos=[0.0, 0.0, z], base_pitch=self.init_pitch)
+        else:
+            d.qpos[:] = self._pm.assembled_qpos(m, ix, self.init_motor, base_pos=[0.0, 0.0, z],
+                                                base_quat=rpy_to_quat(self.init_roll, self.init_pitch, 0.0))
+        d.qvel[:] = 0.0
+        self._mj.mj_forward(m, d)
+        self.motor.reset()
+        self.ticks = 0
+        self._cmd = np.zeros(3)
+        self.applied = np.zeros(3)
+
+    def _base(self):
+        """Base quaternion, body-frame angular velocity, world linear velocity (from qpos/qvel,
+        as HopperEnv.base_pose)."""
+        ix, qpos, qvel = self.index, self.data.qpos, self.data.qvel
+        if self.planar:
+            pitch = float(qpos[ix.base_qpos[2]])
+            quat = rpy_to_quat(0.0, pitch, 0.0)
+            ang = np.array([0.0, qvel[ix.base_qvel[2]], 0.0])
+            lin = np.array([qvel[ix.base_qvel[0]], 0.0, qvel[ix.base_qvel[1]]])
+        else:
+            quat = np.array(qpos[ix.base_qpos[3:7]])
+            ang = np.array(qvel[ix.base_qvel[3:6]])
+            lin = np.array(qvel[ix.base_qvel[:3]])
+        return quat, ang, lin
+
+    # -- Backend interface
+    def read_sensors(self) -> Sensors:
+        ix = self.index
+        q = self.data.qpos[ix.motor_qpos]
+        qd = self.data.qvel[ix.motor_qvel]
+        quat, ang, _ = self._base()
+        quat_m, gyro_m = self.motor.imu(quat, ang)
+        return Sensors(time_s=self.ticks * self.pd_dt, motor_pos=self.motor.encoders(q), imu_quat=quat_m,
+                       imu_gyro=gyro_m, motor_vel=self.motor.driver_velocity(qd))
+
+    def send_torques(self, tau) -> None:
+        self._cmd = np.array(tau, dtype=np.float64).reshape(3)
+
+    def step(self) -> None:
+        ix = self.index
+        self.applied = self.motor.actuate(self._cmd, self.data.qvel[ix.motor_qvel])
+        self.data.ctrl[ix.motor_actuators] = self.applied
+        for _ in range(self.substeps):
+            self._mj.mj_step(self.model, self.data)
+        self.ticks += 1
+
+    # -- ground truth (metrics only; the loop never reads it)
+    def truth(self) -> Dict[str, Any]:
+        from omega.physics import robot as rb
+
+        m, d, ix = self.model, self.data, self.index
+        self._mj.mj_kinematics(m, d)
+        quat, ang, lin = self._base()
+        rpy = quat_to_rpy(quat)
+        pos = np.array(d.xpos[ix.base_body])
+        return dict(
+            time_s=self.ticks * self.pd_dt, base_pos=pos, base_rpy=rpy, base_lin_vel_world=lin, base_ang_vel=ang,
+            base_height=float(pos[2]), foot_clearance=float(d.xpos[ix.foot_body, 2] - rb.FOOT_RADIUS_M),
+            motor_pos=np.array(d.qpos[ix.motor_qpos]), motor_vel=np.array(d.qvel[ix.motor_qvel]),
+            applied_torque=np.array(self.applied), closure_error=float(np.max(self._pm.closure_error(ix, d.site_xpos))),
+            foot_leg=np.array(self._pm.foot_position_leg_frame(m, d)),
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Action maps: raw policy action → (entry for o_t's "previous target" slot, motor targets)
+# --------------------------------------------------------------------------------------------
+
+
+class TorqueMappingActions:
+    """The proposed method: the action is a parallel motor target, a = nominal + scale·raw,
+    clipped to the motor range (HopperEnv.motor_targets); o_t carries a."""
+
+    def __init__(self, nominal_motor_rad: float = 0.3, action_scale_rad: float = 0.5,
+                 q_min: float = MOTOR_MIN_RAD, q_max: float = MOTOR_MAX_RAD):
+        self.nominal = np.full(3, float(nominal_motor_rad))
+        self.scale, self.q_min, self.q_max = float(action_scale_rad), float(q_min), float(q_max)
+
+    @classmethod
+    def from_env_config(cls, cfg) -> "TorqueMappingActions":
+        return cls(cfg.nominal_motor_rad, cfg.action_scale_rad)
+
+    def initial_obs_entry(self) -> np.ndarray:
+        return self.nominal.copy()
+
+    def initial_motor_target(self) -> np.ndarray:
+        return self.nominal.copy()
+
+    def __call__(self, raw):
+        raw = np.asarray(raw, dtype=np.float64).reshape(-1)
+        if raw.shape != (ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {raw.shape}")
+        a = np.clip(self.nominal + self.scale * raw, self.q_min, self.q_max)
+        return a, a
+
+
+class JointTargetActions:
+    """The joint-target-mapping baseline: the action is a desired *serial* joint position
+    q^S = nominal^S + scale^S·raw (clipped to the template's joint ranges); the motors get
+    a^P = IK^P(FK^S(q^S)) (omega.kin.serial_targets_to_parallel). o_t carries q^S (the previous
+    action, as in training). Where q^S has no parallel counterpart the last valid motor target is
+    kept (counted in ``invalid``)."""
+
+    def __init__(self, serial_nominal, serial_scale, serial_low=None, serial_high=None, leg=DEFAULT_LEG):
+        import jax
+
+        from omega.kin import serial_targets_to_parallel
+
+        t = DEFAULT_TEMPLATE
+        self.nominal = np.asarray(serial_nominal, dtype=np.float64).reshape(3)
+        self.scale = np.broadcast_to(np.asarray(serial_scale, dtype=np.float64), (3,)).copy()
+        self.low = np.asarray(serial_low if serial_low is not None else [t.roll_range[0], t.pitch_range[0], t.length_range[0]], dtype=np.float64)
+        self.high = np.asarray(serial_high if serial_high is not None else [t.roll_range[1], t.pitch_range[1], t.length_range[1]], dtype=np.float64)
+        self.q_min, self.q_max = float(leg.q_min), float(leg.q_max)
+        self._map = jax.jit(lambda qs: serial_targets_to_parallel(qs, leg))
+        a0, ok = self._map(self.nominal)
+        if not bool(ok):
+            raise ValueError(f"the serial nominal {self.nominal.tolist()} has no parallel counterpart")
+        self._a0 = np.asarray(a0, dtype=np.float64)
+        self._last = self._a0.copy()
+        self.invalid = 0
+
+    def initial_obs_entry(self) -> np.ndarray:
+        return self.nominal.copy()
+
+    def initial_motor_target(self) -> np.ndarray:
+        self._last = self._a0.copy()
+        return self._a0.copy()
+
+    def __call__(self, raw):
+        raw = np.asarray(raw, dtype=np.float64).reshape(-1)
+        if raw.shape != (ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {raw.shape}")
+        qs = np.clip(self.nominal + self.scale * raw, self.low, self.high)
+        a, ok = self._map(qs)
+        if bool(ok):
+            self._last = np.clip(np.asarray(a, dtype=np.float64), self.q_min, self.q_max)
+        else:
+            self.invalid += 1
+        return qs, self._last.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Observation history
+# --------------------------------------------------------------------------------------------
+
+
+class ObservationBuilder:
+    """o_t and its H-step history, laid out as HopperEnv does (see the module docstring)."""
+
+    def __init__(self, command=(0.0, 0.0), period: float = 0.4, history_len: int = 5):
+        self.command = np.asarray(command, dtype=np.float64).reshape(2)
+        self.period, self.history_len = float(period), int(history_len)
+        self.history: Optional[np.ndarray] = None
+
+    def build(self, motor_pos, rpy, gyro, t: float, prev_target) -> np.ndarray:
+        phi = gait_phase(t, self.period)
+        o = np.concatenate([np.asarray(motor_pos, np.float64), np.asarray(rpy, np.float64), np.asarray(gyro, np.float64),
+                            [math.cos(phi), math.sin(phi)], self.command, [self.period], np.asarray(prev_target, np.float64)])
+        return o.astype(np.float32)
+
+    def reset(self, o: np.ndarray) -> Dict[str, np.ndarray]:
+        """Start: the history is o_0 repeated (HopperEnv.reset)."""
+        self.history = np.tile(np.asarray(o, np.float32)[None], (self.history_len, 1))
+        return self.obs_dict(o)
+
+    def push(self, o: np.ndarray) -> Dict[str, np.ndarray]:
+        """Shift the oldest out, append o_t last (HopperEnv.step)."""
+        self.history = np.concatenate([self.history[1:], np.asarray(o, np.float32)[None]], axis=0)
+        return self.obs_dict(o)
+
+    def obs_dict(self, o) -> Dict[str, np.ndarray]:
+        return {"state": np.asarray(o, np.float32), "history": self.history.copy()}
+
+
+# --------------------------------------------------------------------------------------------
+# Safety
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Rates, PD gains and safety limits of the deployment loop (paper values where marked)."""
+
+    policy_hz: float = 50.0  # paper
+    pd_hz: float = 500.0  # paper (robot)
+    kp: float = 20.0  # paper [N·m/rad]
+    kd: float = 0.5  # paper [N·m·s/rad]
+    history_len: int = 5  # paper
+    velocity_source: str = "finite_difference"  # or "driver"
+    velocity_lowpass_hz: float = 0.0  # first-order low-pass on the velocity (0 = none)
+    torque_limit_nm: float = 9.0  # AK60-6 peak
+    envelope_strength: float = 1.0  # safety clamp: envelope at the measured speed, times this
+    max_tilt_rad: float = math.radians(45.0)  # HopperEnv.max_tilt_rad
+    joint_margin_rad: float = math.radians(5.0)  # chosen: a motor this far past its range stops the loop
+    q_min: float = MOTOR_MIN_RAD
+    q_max: float = MOTOR_MAX_RAD
+
+    @property
+    def decimation(self) -> int:
+        return int(round(self.pd_hz / self.policy_hz))
+
+    def validate(self) -> "LoopConfig":
+        r = self.pd_hz / self.policy_hz
+        if abs(r - round(r)) > 1e-9 or r < 1:
+            raise ValueError(f"pd_hz ({self.pd_hz}) must be a whole multiple of policy_hz ({self.policy_hz})")
+        if self.velocity_source not in ("finite_difference", "driver"):
+            raise ValueError(f"velocity_source must be 'finite_difference' or 'driver', got {self.velocity_source!r}")
+        return self
+
+
+class Safety:
+    """Torque clamp and the stop conditions (see LoopConfig)."""
+
+    def __init__(self, config: LoopConfig):
+        self.config = config
+
+    def clamp(self, tau, qd) -> np.ndarray:
+        """|τ| ≤ min(torque_limit, envelope(|q̇|)) per motor [N·m]."""
+        c = self.config
+        lim = np.minimum(c.torque_limit_nm, envelope_limit(qd, c.envelope_strength))
+        return np.clip(np.asarray(tau, dtype=np.float64), -lim, lim)
+
+    def check(self, q, rpy, gyro, qd) -> Optional[str]:
+        """None when safe, else the reason to stop: 'nonfinite', 'tilt' or 'joint_range'."""
+        c = self.config
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rpy)) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(qd))):
+            return "nonfinite"
+        if tilt_angle(rpy) > c.max_tilt_rad:
+            return "tilt"
+        if np.any(q < c.q_min - c.joint_margin_rad) or np.any(q > c.q_max + c.joint_margin_rad):
+            return "joint_range"
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------
+
+
+class DeploymentLoop:
+    """Policy at ``policy_hz``, motor PD at ``pd_hz``, safety every tick (module docstring).
+
+    Args:
+      policy: ``obs_dict -> raw action (3,)``; obs_dict = {'state': (17,), 'history': (H, 17)}
+        float32.
+      backend: a :class:`Backend` whose ``pd_dt`` equals 1 / ``config.pd_hz``.
+      command: (v_x, v_y) [m/s] in the heading frame; period: gait period T [s].
+      action_map: :class:`TorqueMappingActions` (default) or :class:`JointTargetActions`.
+    """
+
+    def __init__(self, policy: Policy, backend: Backend, config: LoopConfig = LoopConfig(), command=(0.0, 0.0),
+                 period: float = 0.4, action_map=None):
+        self.config = config.validate()
+        if abs(backend.pd_dt - 1.0 / config.pd_hz) > 1e-9:
+            raise ValueError(f"backend PD period {backend.pd_dt} s does not match pd_hz {config.pd_hz}")
+        self.policy, self.backend = policy, backend
+        self.action_map = action_map or TorqueMappingActions()
+        self.obs = ObservationBuilder(command, period, config.history_len)
+        self.safety = Safety(config)
+        self.reset()
+
+    def reset(self) -> None:
+        self.ticks = 0
+        self.policy_steps = 0
+        self.t0: Optional[float] = None
+        self.prev_obs_entry = self.action_map.initial_obs_entry()
+        self.target = self.action_map.initial_motor_target()
+        self.stopped: Optional[str] = None
+        self.stop_time: Optional[float] = None
+        self._q_prev: Optional[np.ndarray] = None
+        self._t_prev: Optional[float] = None
+        self._qd = np.zeros(3)
+        self.last_obs: Optional[Dict[str, np.ndarray]] = None
+        self.last_action = np.zeros(3)
+        self.last_tau = np.zeros(3)
+
+    def _velocity(self, s: Sensors) -> np.ndarray:
+        c = self.config
+        if c.velocity_source == "driver" and s.motor_vel is not None:
+            raw = np.asarray(s.motor_vel, dtype=np.float64)
+        elif self._q_prev is None:
+            raw = np.zeros(3)
+        else:
+            dt = s.time_s - self._t_prev
+            dt = dt if dt > 0 else self.backend.pd_dt
+            raw = (np.asarray(s.motor_pos, np.float64) - self._q_prev) / dt
+        if c.velocity_lowpass_hz > 0:
+            alpha = self.backend.pd_dt / (self.backend.pd_dt + 1.0 / (2 * math.pi * c.velocity_lowpass_hz))
+            raw = self._qd + alpha * (raw - self._qd)
+        self._q_prev, self._t_prev = np.array(s.motor_pos, np.float64), s.time_s
+        return raw
+
+    def _stop(self, reason: str, t: float) -> None:
+        if self.stopped is None:
+            self.stopped, self.stop_time = reason, t
+
+    def tick(self) -> Dict[str, Any]:
+        """One PD period: sensors, safety, (policy), PD, send, step. Returns what happened."""
+        s = self.backend.read_sensors()
+        if self.t0 is None:
+            self.t0 = s.time_s
+        t = s.time_s - self.t0
+        q = np.asarray(s.motor_pos, dtype=np.float64)
+        rpy = quat_to_rpy(s.imu_quat) if np.all(np.isfinite(s.imu_quat)) else np.full(3, np.nan)
+        gyro = np.asarray(s.imu_gyro, dtype=np.float64)
+        qd = self._velocity(s)
+        self._qd = qd
+        reason = self.safety.check(q, rpy, gyro, qd)
+        if reason is not None:
+            self._stop(reason, t)
+        ran_policy = False
+        if self.stopped is None and self.ticks % self.config.decimation == 0:
+            o = self.obs.build(q, rpy, gyro, t, self.prev_obs_entry)
+            obs = self.obs.reset(o) if self.policy_steps == 0 else self.obs.push(o)
+            raw = np.asarray(self.policy(obs), dtype=np.float64).reshape(-1)
+            if not np.all(np.isfinite(raw)):
+                self._stop("nonfinite_action", t)
+            else:
+                self.prev_obs_entry, self.target = self.action_map(raw)
+                self.last_obs, self.last_action = obs, raw
+                self.policy_steps += 1
+                ran_policy = True
+        if self.stopped is None:
+            c = self.config
+            tau = self.safety.clamp(c.kp * (self.target - q) - c.kd * qd, qd)
+        else:
+            tau = np.zeros(3)
+        self.backend.send_torques(tau)
+        self.backend.step()
+        self.last_tau = tau
+        self.ticks += 1
+        return dict(t=t, q=q, qd=qd, rpy=rpy, target=self.target.copy(), tau=tau, ran_policy=ran_policy)
+
+    def run(self, duration_s: float, truth: Optional[Callable[[], Dict[str, Any]]] = None,
+            stop_when: Optional[Callable[[Dict[str, Any]], Optional[str]]] = None, record: bool = True) -> Dict[str, Any]:
+        """Run ``duration_s`` seconds of PD ticks (or until a safety stop).
+
+        ``truth()`` (simulation only) is logged after every tick, and ``stop_when(truth)`` may
+        end the run with a reason (e.g. a fall judged from the simulator's state). Returns
+        per-tick arrays (``t, q, qd, target, tau, ran_policy`` and ``truth/<key>``), per-policy
+        step arrays (``policy_t``, ``obs``, ``action``) and ``stopped``, ``stop_time``.
+        """
+        n = int(round(duration_s * self.config.pd_hz))
+        log: Dict[str, list] = {}
+        pol_t, pol_obs, pol_act = [], [], []
+        for _ in range(n):
+            out = self.tick()
+            if record:
+                for k, v in out.items():
+                    log.setdefault(k, []).append(v)
+                if out["ran_policy"]:
+                    pol_t.append(out["t"])
+                    pol_obs.append(self.last_obs["state"])
+                    pol_act.append(self.last_action)
+            if truth is not None:
+                tr = truth()
+                if record:
+                    for k, v in tr.items():
+                        log.setdefault("truth/" + k, []).append(v)
+                if stop_when is not None and self.stopped is None:
+                    why = stop_when(tr)
+                    if why:
+                        self._stop(why, out["t"] + self.backend.pd_dt)
+            if self.stopped is not None:
+                break
+        res: Dict[str, Any] = {k: np.asarray(v) for k, v in log.items()}
+        res.update(policy_t=np.asarray(pol_t), obs=np.asarray(pol_obs), action=np.asarray(pol_act),
+                   stopped=self.stopped, stop_time=self.stop_time, ticks=self.ticks,
+                   survival_time_s=self.stop_time if self.stopped else self.ticks / self.config.pd_hz)
+        return res
+
+
+# --------------------------------------------------------------------------------------------
+# Trained omega checkpoints as plain policies
+# --------------------------------------------------------------------------------------------
+
+
+class CheckpointPolicy:
+    """``obs_dict -> raw action`` from trained omega parameters: ``jax.jit`` of
+    :func:`omega.evaluation.make_policy` on one environment. Keeps the encoder's last velocity
+    and contact estimates in ``last_velocity`` / ``last_contact``."""
+
+    def __init__(self, nets, params, obs_stats, variant, normalize: bool = True, obs_clip: Optional[float] = 10.0,
+                 info: Optional[dict] = None):
+        import jax
+        import jax.numpy as jnp
+
+        from omega.evaluation import make_policy
+
+        self._jnp = jnp
+        self.nets, self.normalize, self.obs_clip = nets, normalize, obs_clip
+        self._f = jax.jit(make_policy(nets, normalize, obs_clip))
+        self.params, self.obs_stats = params, obs_stats
+        self.variant = jnp.asarray(variant, jnp.float32)
+        self._priv = jnp.zeros((nets.obs_size + nets.privileged_size,), jnp.float32)
+        self.info = info or {}
+        self.last_velocity = np.zeros(3)
+        self.last_contact = 0.0
+
+    def jax_policy(self) -> Callable:
+        """The underlying ``policy(params, obs_stats, variant, obs)`` (for omega.evaluation in the
+        training simulation); call it with ``self.params, self.obs_stats, self.variant``."""
+        from omega.evaluation import make_policy
+
+        return make_policy(self.nets, self.normalize, self.obs_clip)
+
+    def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
+        jnp = self._jnp
+        o = {"state": jnp.asarray(obs["state"], jnp.float32), "history": jnp.asarray(obs["history"], jnp.float32),
+             "privileged_state": self._priv}  # normalize_obs wants the key; the actor does not use it
+        a, v, c = self._f(self.params, self.obs_stats, self.variant, o)
+        self.last_velocity, self.last_contact = np.asarray(v), float(c)
+        return np.asarray(a, dtype=np.float64)
+
+
+def load_checkpoint_policy(run_dir, variant: str = "proposed", seed: int = 0, run_index: Optional[int] = None,
+                           train_config=None, step: Optional[int] = None, env=None) -> CheckpointPolicy:
+    """A :class:`CheckpointPolicy` from a training output folder.
+
+    ``run_dir``: an experiment folder holding ``train/`` (ablation layout), a run directory
+    holding ``checkpoints/`` or a checkpoint directory. Sweeps (a leading run axis) are resolved
+    to the ``seed``-th run of ``variant`` (runs in :func:`experiments.common.run_list` order),
+    or to ``run_index``. The network sizes come from ``train_config`` (default: TrainConfig());
+    observation/privileged sizes from ``env`` (default: HopperEnv's). Only parameters,
+    observation statistics and the variant are read, so the training batch size does not matter.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from omega.agents import checkpoint as ckpt
+    from omega.agents.config import TrainConfig
+    from omega.agents.networks import init_params, make_networks
+    from omega.agents.normalization import init_obs_stats
+    from omega.agents.variants import VARIANTS
+
+    cfg = train_config or TrainConfig()
+    path = Path(run_dir)
+    if (path / "train").is_dir():
+        path = path / "train"
+    raw, meta = ckpt.load_checkpoint(str(path), None, step)
+    variants = np.asarray(raw["variant"], np.float32)
+    batched = variants.ndim == 2
+    if batched:
+        if run_index is None:
+            want = VARIANTS[variant]
+            hits = [i for i in range(variants.shape[0]) if np.allclose(variants[i], want)]
+            if len(hits) <= seed:
+                raise ValueError(f"{path}: {len(hits)} run(s) of variant {variant!r}, seed {seed} requested "
+                                 f"(variants in the checkpoint: {variants.tolist()})")
+            run_index = hits[seed]
+        pick = lambda x: np.asarray(x)[run_index]  # noqa: E731
+    else:
+        run_index = 0
+        pick = np.asarray
+    obs_size = getattr(env, "observation_size", OBS_SIZE)
+    priv_size = getattr(env, "privileged_size", PRIVILEGED_SIZE)
+    hist = getattr(env, "history_len", 5)
+    nets = make_networks(cfg.network, obs_size, priv_size, hist, getattr(env, "action_size", ACTION_SIZE))
+    params = jax.tree.map(lambda x: jnp.asarray(pick(x)), raw["params"])
+    ref = jax.eval_shape(lambda k: init_params(nets, k), jax.random.PRNGKey(0))
+    got_s = jax.tree.map(lambda x: tuple(x.shape), params)
+    ref_s = jax.tree.map(lambda x: tuple(x.shape), ref)
+    if got_s != ref_s:
+        raise ValueError(f"{path}: parameters do not match the networks of the given train_config "
+                         f"(saved {got_s}, expected {ref_s})")
+    st = raw["obs_stats"]
+    stats = init_obs_stats(obs_size, priv_size)
+    stats = stats.replace(
+        mean={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["mean"].items()},
+        std={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["std"].items()},
+        summed_variance={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["summed_variance"].items()},
+    )
+    info = dict(meta=meta, run_index=run_index, path=str(path), variant=pick(raw["variant"]).tolist(),
+                iteration=int(pick(raw["iteration"])))
+    return CheckpointPolicy(nets, params, stats, pick(raw["variant"]), cfg.normalize_observations, cfg.obs_clip, info)

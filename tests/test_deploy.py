@@ -1,0 +1,302 @@
+"""The deployment loop (omega.deploy): observation/history vs HopperEnv, the 500 Hz PD holding a
+pose on the closed-chain stand-in vs omega.kin.fk, safety (envelope clamp, tilt stop, joint-range
+guard), the control delay, the checkpoint adapter and the joint-target action map.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega.deploy import (
+    DeploymentLoop, JointTargetActions, LoopConfig, MotorModel, MotorModelConfig, Safety, Sensors, StandInBackend,
+    TorqueMappingActions, load_checkpoint_policy, quantize_angle, rpy_to_quat,
+)
+from omega.kin import fk, serial_fk, serial_to_parallel
+
+RPM = 2 * math.pi / 60
+
+
+class FakeBackend:
+    """Returns scripted sensor readings (one per tick, the last one repeated) and records the
+    torques sent."""
+
+    pd_dt = 0.002
+
+    def __init__(self, readings):
+        self.readings, self.sent, self.ticks = list(readings), [], 0
+
+    def read_sensors(self):
+        s = self.readings[min(self.ticks, len(self.readings) - 1)]
+        return Sensors(time_s=self.ticks * self.pd_dt, motor_pos=s["q"], imu_quat=s.get("quat", np.array([1.0, 0, 0, 0])),
+                       imu_gyro=s.get("gyro", np.zeros(3)), motor_vel=s.get("qd"))
+
+    def send_torques(self, tau):
+        self.sent.append(np.array(tau))
+
+    def step(self):
+        self.ticks += 1
+
+
+class Scripted:
+    """Policy returning given raw actions in turn and recording the observations it saw."""
+
+    def __init__(self, actions):
+        self.actions, self.seen = list(actions), []
+
+    def __call__(self, obs):
+        self.seen.append({k: np.array(v) for k, v in obs.items()})
+        return self.actions[min(len(self.seen) - 1, len(self.actions) - 1)]
+
+
+# --------------------------------------------------------------------------------------------
+# Observation and history vs HopperEnv
+# --------------------------------------------------------------------------------------------
+
+
+def test_observation_and_history_match_hopper_env():
+    """Same sensor values → the loop's o_t and 5-step history equal HopperEnv's (layout, phase,
+    previous-target slot, history order). The env's physics is stubbed out: before every step
+    the test writes a random template state into the env, and the loop gets the sensors the
+    robot would read in that state (motor angles through omega.kin, base quaternion, body rate)."""
+    from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig
+    from omega.physics.env import HopperEnv
+    from omega.physics.template_model import NOMINAL_LENGTH_M
+
+    env = HopperEnv(EnvConfig(planar=False, randomization=RandomizationConfig.off(), push=PushConfig(random_interval_s=0.0),
+                              init_tilt_rad=0.0))
+    env.physics = lambda data, params, target, prev_target: (data, jnp.float32(0.0), jnp.zeros(3), jnp.bool_(True))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    # strong types: reset's and step's outputs then share avals (one compile of step)
+    state = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), state)
+    step = jax.jit(env.step_no_reset)
+    to_parallel = jax.jit(serial_to_parallel)
+    ix = env.index
+    rng = np.random.default_rng(0)
+    K = 8
+    actions = rng.uniform(-1.2, 1.2, (K + 1, 3))  # some beyond ±1: the motor-range clip is exercised
+    env_obs, sensors = [state.obs], []
+
+    def robot_sensors(qpos, qvel):
+        qs = np.asarray(qpos)[ix.leg_qpos] + np.array([0.0, 0.0, NOMINAL_LENGTH_M])
+        q_motor = np.asarray(to_parallel(jnp.asarray(qs), jnp.asarray(np.asarray(qvel)[ix.leg_qvel])).q)
+        return {"q": q_motor, "quat": np.asarray(qpos)[ix.base_qpos[3:7]], "gyro": np.asarray(qvel)[ix.base_qvel[3:6]]}
+
+    sensors.append(robot_sensors(state.data.qpos, state.data.qvel))
+    for k in range(K):
+        qpos = np.array(state.data.qpos)
+        qvel = rng.normal(0.0, 1.0, np.shape(state.data.qvel))
+        qpos[ix.base_qpos[:3]] = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.4, 0.6)]
+        qpos[ix.base_qpos[3:7]] = rpy_to_quat(*rng.uniform(-0.3, 0.3, 2), rng.uniform(-3.0, 3.0))
+        qpos[ix.leg_qpos] = [rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.38, 0.48) - NOMINAL_LENGTH_M]
+        state = state.replace(data=state.data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)))
+        state = step(state, jnp.asarray(actions[k], jnp.float32))
+        env_obs.append(state.obs)
+        sensors.append(robot_sensors(state.data.qpos, state.data.qvel))
+    cfg = LoopConfig()
+    readings = [sensors[j // cfg.decimation] for j in range((K + 1) * cfg.decimation)]
+    policy = Scripted(actions)
+    loop = DeploymentLoop(policy, FakeBackend(readings), cfg, command=np.asarray(state.params.command),
+                          period=float(state.params.period), action_map=TorqueMappingActions.from_env_config(env.config))
+    for _ in range((K + 1) * cfg.decimation):
+        loop.tick()
+    assert loop.stopped is None and len(policy.seen) == K + 1
+    for k in range(K + 1):
+        np.testing.assert_allclose(policy.seen[k]["state"], np.asarray(env_obs[k]["state"]), atol=2e-5, err_msg=f"o_{k}")
+        np.testing.assert_allclose(policy.seen[k]["history"], np.asarray(env_obs[k]["history"]), atol=2e-5, err_msg=f"history {k}")
+    # the phase slot really moves (t = k·20 ms) and the previous-target slot is the clipped target
+    phi = -2 * math.pi + 4 * math.pi * ((K * 0.02 / float(state.params.period)) % 1.0)
+    np.testing.assert_allclose(policy.seen[K]["state"][9:11], [math.cos(phi), math.sin(phi)], atol=1e-5)
+    np.testing.assert_allclose(policy.seen[K]["state"][14:17], np.clip(0.3 + 0.5 * actions[K - 1], -math.pi / 3, math.radians(80)), atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# PD on the stand-in
+# --------------------------------------------------------------------------------------------
+
+
+def test_pd_500hz_holds_pose_on_fixed_base_stand_in():
+    """Fixed base, gravity on, full motor model (14-bit encoder, 2-tick delay, IMU noise), the
+    paper's PD (20, 0.5) at 500 Hz, finite-difference velocities: after 0.6 s the foot sits where
+    omega.kin.fk puts it for the commanded motor angles, and the policy ran at 50 Hz."""
+    cfg = LoopConfig()
+    for raw in (np.zeros(3), np.array([0.6, -0.2, 0.3]), np.array([-0.4, 0.5, 0.9])):
+        backend = StandInBackend(planar=False, fixed_base=True, base_z_m=1.0)
+        policy = Scripted([raw])
+        loop = DeploymentLoop(policy, backend, cfg, command=(0.0, 0.0), period=0.4)
+        log = loop.run(0.6, truth=backend.truth)
+        assert log["stopped"] is None
+        assert len(policy.seen) == 30  # 0.6 s at 50 Hz
+        target = np.clip(0.3 + 0.5 * raw, -math.pi / 3, math.radians(80))
+        foot_sim = log["truth/foot_leg"][-50:].mean(0)
+        err_target = np.linalg.norm(foot_sim - np.asarray(fk(target)))
+        assert err_target < 4e-3, (raw, err_target)  # measured 1.1–2.2 mm (gravity sag of the PD)
+        q_true = log["truth/motor_pos"][-1]
+        assert np.max(np.abs(q_true - target)) < math.radians(1.0)
+        assert np.linalg.norm(log["truth/foot_leg"][-1] - np.asarray(fk(q_true))) < 5e-4  # closed chain = kin
+        assert np.all(np.abs(log["tau"]) <= 9.0 + 1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Safety
+# --------------------------------------------------------------------------------------------
+
+
+def _envelope_by_hand(rpm):
+    return 9.0 if rpm <= 160 else max(0.0, 9.0 * (280 - rpm) / 120)
+
+
+def test_torque_clamp_obeys_ak60_envelope():
+    safety = Safety(LoopConfig())
+    speeds_rpm = np.array([0.0, 100.0, 160.0, 190.0, 220.0, 250.0, 280.0, 320.0])
+    for sign in (1.0, -1.0):
+        qd = sign * speeds_rpm * RPM
+        out = safety.clamp(np.full(len(qd), 25.0), qd)  # clamp works on any shape
+        np.testing.assert_allclose(out, [_envelope_by_hand(r) for r in speeds_rpm], atol=1e-9)
+        np.testing.assert_allclose(safety.clamp(np.full(len(qd), -25.0), qd), -out, atol=1e-9)
+    np.testing.assert_allclose(safety.clamp([3.0, -2.0, 0.5], np.zeros(3)), [3.0, -2.0, 0.5])  # inside: untouched
+    # Through the loop: driver velocity 220 rpm on motor 0, large tracking error → 4.5 N·m at most.
+    readings = [{"q": np.array([-0.5, -0.5, -0.5]), "qd": np.array([220.0 * RPM, 0.0, 0.0])}]
+    backend = FakeBackend(readings)
+    loop = DeploymentLoop(Scripted([np.ones(3)]), backend, LoopConfig(velocity_source="driver"))
+    loop.tick()
+    np.testing.assert_allclose(backend.sent[0], [4.5, 9.0, 9.0], atol=1e-9)
+    # And the stand-in's motors limit what they apply by the envelope at their true speed.
+    mm = MotorModel(MotorModelConfig(delay_ticks=0))
+    np.testing.assert_allclose(mm.actuate([9.0, -9.0, 9.0], np.array([0.0, -250.0, 300.0]) * RPM), [9.0, -2.25, 0.0], atol=1e-9)
+
+
+def test_tilt_beyond_limit_stops_loop_with_zero_torque():
+    """Planar stand-in, started pitched 0.3 rad with the nominal pose held: it falls over; the
+    loop stops on tilt (> 45°), sends zero torque from that tick on, and the motors go limp once
+    the delayed commands are through."""
+    delay = 2
+    backend = StandInBackend(planar=True, init_pitch_rad=0.3, motor=MotorModelConfig(delay_ticks=delay))
+    policy = Scripted([np.zeros(3)])
+    loop = DeploymentLoop(policy, backend, LoopConfig())
+    log = loop.run(5.0, truth=backend.truth)
+    assert log["stopped"] == "tilt"
+    pitch = log["truth/base_rpy"][:, 1]
+    assert abs(pitch[-1]) > math.radians(44.0)  # the IMU (noise 0.01 rad) saw > 45°
+    assert np.all(np.abs(pitch[:-2]) < math.radians(47.0))  # ... and the stop came right away
+    assert np.any(np.abs(log["tau"][:-1]) > 0.1) and np.all(log["tau"][-1] == 0.0)
+    calls = len(policy.seen)
+    for _ in range(delay + 3):
+        out = loop.tick()
+        assert np.all(out["tau"] == 0.0)
+    assert np.all(backend.applied == 0.0) and len(policy.seen) == calls  # limp; the policy no longer runs
+    # Upright within the limit: no stop.
+    ok = DeploymentLoop(Scripted([np.zeros(3)]), StandInBackend(planar=True, init_pitch_rad=math.radians(40.0)), LoopConfig())
+    ok.tick()
+    assert ok.stopped is None
+
+
+def test_joint_range_violation_is_caught():
+    q_max = math.radians(80.0)
+    for excess_deg, stops in ((4.0, False), (6.0, True)):
+        q = np.array([0.3, q_max + math.radians(excess_deg), 0.3])
+        backend = FakeBackend([{"q": q}])
+        loop = DeploymentLoop(Scripted([np.zeros(3)]), backend, LoopConfig(joint_margin_rad=math.radians(5.0)))
+        loop.tick()
+        assert (loop.stopped == "joint_range") == stops
+        if stops:
+            assert np.all(backend.sent[0] == 0.0)
+    low = FakeBackend([{"q": np.array([0.0, 0.0, math.radians(-66.0)])}])
+    loop = DeploymentLoop(Scripted([np.zeros(3)]), low, LoopConfig())
+    loop.tick()
+    assert loop.stopped == "joint_range"
+    nan = FakeBackend([{"q": np.array([0.0, np.nan, 0.0])}])
+    loop = DeploymentLoop(Scripted([np.zeros(3)]), nan, LoopConfig())
+    loop.tick()
+    assert loop.stopped == "nonfinite"
+
+
+# --------------------------------------------------------------------------------------------
+# Control delay and sensors
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("delay", [0, 3])
+def test_control_delay_shifts_applied_torque(delay):
+    """Torques sent at tick k reach the motors at tick k + delay; the physics agrees: with gravity
+    off and the base fixed, the motor starts moving only after the delay."""
+    backend = StandInBackend(planar=False, fixed_base=True, base_z_m=1.0, motor=MotorModelConfig(delay_ticks=delay))
+    backend.model.opt.gravity[:] = 0.0
+    rng = np.random.default_rng(1)
+    sent = np.zeros((12, 3))
+    sent[2:] = rng.uniform(-2, 2, (10, 3))  # nothing for two ticks, then a torque every tick
+    applied, vel = [], []
+    for k in range(len(sent)):
+        backend.send_torques(sent[k])
+        backend.step()
+        applied.append(backend.applied.copy())
+        vel.append(backend.data.qvel[backend.index.motor_qvel].copy())
+    applied, vel = np.array(applied), np.array(vel)
+    expected = np.vstack([np.zeros((delay, 3)), sent[: len(sent) - delay]])
+    np.testing.assert_allclose(applied, expected, atol=1e-12)
+    first_move = int(np.argmax(np.any(np.abs(vel) > 1e-2, axis=1)))  # rad/s; a torque of ~1 N·m gives ~1 rad/s per tick
+    assert np.max(np.abs(vel[: 2 + delay])) < 1e-3
+    assert first_move == 2 + delay
+
+
+def test_encoder_resolution_and_joint_target_map():
+    lsb = 2 * math.pi / 2**14
+    q = np.array([0.1234567, -0.7654321, 1.2])
+    qq = quantize_angle(q, 14)
+    assert np.all(np.abs(qq - q) <= lsb / 2 + 1e-15)
+    np.testing.assert_allclose(qq / lsb, np.round(qq / lsb), atol=1e-9)
+    # joint-target mapping: desired serial joints → motor targets with the same foot position
+    jt = JointTargetActions(serial_nominal=[0.0, 0.0, 0.42], serial_scale=[0.2, 0.2, 0.06])
+    for raw in (np.zeros(3), np.array([0.5, -0.8, 1.0]), np.array([-1.0, 0.3, -0.7])):
+        qs, a = jt(raw)
+        np.testing.assert_allclose(qs, [0.2 * raw[0], 0.2 * raw[1], 0.42 + 0.06 * raw[2]], atol=1e-12)
+        np.testing.assert_allclose(np.asarray(fk(a)), np.asarray(serial_fk(jnp.asarray(qs))), atol=2e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoint adapter
+# --------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_policy_matches_make_policy(tmp_path):
+    """A two-run sweep checkpoint (proposed, estimation_only): the adapter picks the proposed run
+    and returns what omega.evaluation.make_policy gives on the same parameters."""
+    from omega.agents import checkpoint as ckpt
+    from omega.agents.config import TrainConfig
+    from omega.agents.networks import init_params, make_networks
+    from omega.agents.normalization import init_obs_stats
+    from omega.agents.variants import VARIANTS
+    from omega.evaluation import make_policy
+
+    cfg = TrainConfig()
+    nets = make_networks(cfg.network, 17, 26, 5, 3)
+    init = jax.jit(lambda k: init_params(nets, k))
+    runs = [init(jax.random.PRNGKey(i)) for i in (7, 8)]
+    stats = init_obs_stats(17, 26)
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(2, 17)).astype(np.float32)
+    std = rng.uniform(0.5, 2.0, (2, 17)).astype(np.float32)
+    tree = {
+        "params": jax.tree.map(lambda *x: jnp.stack(x), *runs),
+        "obs_stats": {"mean": {"state": mean, "privileged_state": np.zeros((2, 43), np.float32)},
+                      "std": {"state": std, "privileged_state": np.ones((2, 43), np.float32)},
+                      "summed_variance": {"state": np.ones((2, 17), np.float32), "privileged_state": np.ones((2, 43), np.float32)}},
+        "variant": np.stack([VARIANTS["estimation_only"], VARIANTS["proposed"]]),
+        "iteration": np.array([5, 5], np.int32),
+    }
+    mgr = ckpt.make_manager(str(tmp_path / "train" / "checkpoints"))
+    ckpt.save_checkpoint(mgr, 1, tree, {"chunk": 1, "runs": 2})
+    mgr.close()
+    pol = load_checkpoint_policy(tmp_path)  # proposed → run index 1
+    assert pol.info["run_index"] == 1
+    obs = {"state": rng.normal(size=17).astype(np.float32), "history": rng.normal(size=(5, 17)).astype(np.float32)}
+    ref_stats = stats.replace(mean={"state": jnp.asarray(mean[1]), "privileged_state": jnp.zeros(43)},
+                              std={"state": jnp.asarray(std[1]), "privileged_state": jnp.ones(43)})
+    ref, _, _ = jax.jit(make_policy(nets))(runs[1], ref_stats, jnp.asarray(VARIANTS["proposed"]),
+                                  {**{k: jnp.asarray(v) for k, v in obs.items()}, "privileged_state": jnp.zeros(43)})
+    np.testing.assert_allclose(pol(obs), np.asarray(ref), rtol=1e-4, atol=1e-7)
+    assert np.max(np.abs(np.asarray(ref))) > 1e-4  # a non-trivial output
+    with pytest.raises(ValueError):
+        load_checkpoint_policy(tmp_path, variant="latent_only")

@@ -1,0 +1,171 @@
+"""Policy export for the robot computer: ONNX (onnxruntime) and NumPy paths equal the JAX policy;
+per-step latency fits the 50 Hz loop; load_policy restores a run from a sweep checkpoint."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega.agents import checkpoint as ckpt
+from omega.agents.config import PPOConfig, TrainConfig
+from omega.agents.networks import init_params, make_networks
+from omega.agents.normalization import init_obs_stats
+from omega.agents.toy_env import ToyHopEnv
+from omega.agents.train import make_trainer
+from omega.agents.variants import VARIANTS, variant_array
+from omega.deploy.export import (HistoryBuffer, NumpyPolicy, OnnxPolicy, PolicyWeights, export_policy,
+                                 main as export_main, measure_latency)
+from omega.evaluation import make_policy
+from omega.physics.config import EnvConfig
+from omega.physics.env import HopperEnv
+
+pytest.importorskip("onnxruntime")
+
+TOL = 1e-5  # max abs difference allowed between the exported paths and JAX (float32)
+OBS, PRIV, H, ACT = HopperEnv.observation_size, HopperEnv.privileged_size, EnvConfig().history_len, HopperEnv.action_size
+
+
+def hopper_policy_pieces(seed=0, actor_gain=1.0):
+    """Freshly initialised networks at the hopper's sizes (17 obs, H = 5) and non-trivial
+    observation statistics (so normalisation and clipping matter)."""
+    cfg = TrainConfig()
+    nets = make_networks(cfg.network, OBS, PRIV, H, ACT)
+    params = jax.jit(lambda k: init_params(nets, k))(jax.random.PRNGKey(seed))  # eager init is ~10x slower
+    if actor_gain != 1.0:  # the actor's output layer starts at gain 0.01; scale it up to get O(1) actions
+        params["actor"]["params"]["mean"]["kernel"] = params["actor"]["params"]["mean"]["kernel"] * actor_gain
+    rng = np.random.default_rng(seed)
+    stats = init_obs_stats(OBS, PRIV)
+    stats = stats.replace(
+        mean={"state": jnp.asarray(rng.normal(0, 0.5, OBS), jnp.float32), "privileged_state": stats.mean["privileged_state"]},
+        std={"state": jnp.asarray(rng.uniform(0.2, 2.0, OBS), jnp.float32), "privileged_state": stats.std["privileged_state"]})
+    return cfg, nets, params, stats
+
+
+def random_obs(n, obs_size=OBS, history_len=H, seed=1):
+    rng = np.random.default_rng(seed)
+    hist = rng.normal(0, 2.0, (n, history_len, obs_size)).astype(np.float32)
+    hist[: n // 8] *= 20.0  # far outside the statistics: exercises the ±10 clip
+    return hist, hist[:, -1].copy()
+
+
+_POLICIES = {}
+
+
+def jax_reference(nets, cfg, params, stats, variant, hist, state):
+    key = (nets, cfg.normalize_observations, cfg.obs_clip)
+    if key not in _POLICIES:  # one compiled policy for all cases (the variant is data)
+        _POLICIES[key] = jax.jit(make_policy(nets, cfg.normalize_observations, cfg.obs_clip))
+    policy = _POLICIES[key]
+    obs = {"history": jnp.asarray(hist), "state": jnp.asarray(state),
+           "privileged_state": jnp.zeros(state.shape[:-1] + (OBS + PRIV,), jnp.float32)}
+    return [np.asarray(x) for x in policy(params, stats, variant_array(variant), obs)]
+
+
+@pytest.fixture(scope="module")
+def pieces():
+    return {g: hopper_policy_pieces(actor_gain=g) for g in (1.0, 100.0)}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("actor_gain", [1.0, 100.0])
+def test_onnx_and_numpy_match_jax(tmp_path, pieces, variant, actor_gain):
+    cfg, nets, params, stats = pieces[actor_gain]
+    hist, state = random_obs(512)
+    ref = jax_reference(nets, cfg, params, stats, variant, hist, state)
+    paths = export_policy(tmp_path, params, stats, variant_array(variant), activation=cfg.network.activation,
+                          normalize=cfg.normalize_observations, obs_clip=cfg.obs_clip, env_config=EnvConfig())
+    onnx_pol, np_pol = OnnxPolicy(paths["onnx"]), NumpyPolicy.load(paths["npz"])
+    diffs = {}
+    for name, pol in (("onnx", onnx_pol), ("numpy", np_pol)):
+        out = pol(hist, state)
+        for key, a, b in zip(("action", "velocity", "contact"), out, ref):
+            assert a.shape == b.shape and a.dtype == np.float32
+            diffs[f"{name}/{key}"] = float(np.max(np.abs(a - b)))
+    scale = float(np.max(np.abs(ref[0])))
+    print(f"\n[parity {variant}, |action| max {scale:.3g}] " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
+    assert max(diffs.values()) <= TOL, diffs
+    # a single observation (no batch axis) gives the same numbers
+    a1 = onnx_pol(hist[3], state[3])[0]
+    np.testing.assert_allclose(a1, ref[0][3], atol=TOL, rtol=0)
+    assert onnx_pol.meta["history_len"] == H and onnx_pol.meta["variant"] == VARIANTS[variant].tolist()
+
+
+def test_latency_fits_the_50hz_loop(tmp_path, pieces):
+    cfg, nets, params, stats = pieces[100.0]
+    paths = export_policy(tmp_path, params, stats, variant_array("proposed"))
+    hist, state = random_obs(1)
+    res = {}
+    for name, pol in (("numpy", NumpyPolicy.load(paths["npz"])), ("onnx", OnnxPolicy(paths["onnx"]))):
+        res[name] = measure_latency(pol, hist[0], state[0], repeats=2000)
+    print("\n[latency per policy step, batch 1] " + "; ".join(
+        f"{k}: median {v['median_ms']:.3f} ms, p99 {v['p99_ms']:.3f} ms, max {v['max_ms']:.3f} ms" for k, v in res.items()))
+    for v in res.values():
+        assert v["median_ms"] < 5.0  # generous: the 50 Hz loop has 20 ms per step
+
+
+def test_weights_roundtrip_and_motor_targets(tmp_path, pieces):
+    cfg, nets, params, stats = pieces[100.0]
+    w = PolicyWeights.from_params(params, stats, VARIANTS["latent_only"], meta={"action": {
+        "nominal_motor_rad": 0.3, "action_scale_rad": 0.5, "motor_min_rad": -1.0, "motor_max_rad": 1.3}})
+    w2 = PolicyWeights.load_npz(w.save_npz(tmp_path / "w.npz"))
+    hist, state = random_obs(16)
+    for a, b in zip(NumpyPolicy(w)(hist, state), NumpyPolicy(w2)(hist, state)):
+        np.testing.assert_array_equal(a, b)
+    assert (w2.history_len, w2.obs_size, w2.action_size) == (H, OBS, ACT)
+    np.testing.assert_allclose(w2.motor_targets(np.array([0.0, 10.0, -10.0])), [0.3, 1.3, -1.0])
+    with pytest.raises(ValueError, match="activation"):
+        PolicyWeights.from_params(params, stats, VARIANTS["proposed"], activation="gelu")
+
+
+def test_history_buffer_matches_env_convention():
+    buf = HistoryBuffer(3, 2)
+    np.testing.assert_array_equal(buf.push(np.array([1.0, 1.0])), [[1, 1]] * 3)  # reset: tiled
+    np.testing.assert_array_equal(buf.push(np.array([2.0, 2.0])), [[1, 1], [1, 1], [2, 2]])  # newest last
+
+
+# ------------------------------------------------------------------ load_policy on a sweep checkpoint
+
+
+def toy_trainer():
+    cfg = TrainConfig(num_envs=4, num_steps=4, iterations_per_chunk=1, num_chunks=1,
+                      ppo=dataclasses.replace(PPOConfig(), num_minibatches=2, num_epochs=1))
+    return make_trainer(cfg, ToyHopEnv())
+
+
+def test_load_policy_restores_the_requested_run(tmp_path):
+    from omega.api import load_policy
+
+    trainer = toy_trainer()
+    init = jax.jit(trainer.init)
+    runs = [(v, s) for v in VARIANTS for s in range(2)]  # run_list order
+    states = [init(jax.random.PRNGKey(100 + i), variant_array(v)) for i, (v, _) in enumerate(runs)]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+    mgr = ckpt.make_manager(str(tmp_path / "train" / ckpt.CHECKPOINT_SUBDIR))
+    ckpt.save_checkpoint(mgr, 1, stacked, {"chunk": 1, "iteration": 1, "runs": len(runs)})
+
+    env = ToyHopEnv()
+    obs = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 5)).obs
+    policy = jax.jit(make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip))
+    for run in (("estimation_only", 1), ("proposed", 0), 5):
+        fn, info = load_policy(str(tmp_path), run=run, seeds=2, envs=4)
+        i = runs.index(run) if isinstance(run, tuple) else run
+        ref = policy(states[i].params, states[i].obs_stats, states[i].variant, obs)[0]
+        np.testing.assert_allclose(np.asarray(fn({"state": obs["state"], "history": obs["history"]})), np.asarray(ref),
+                                   atol=1e-6, rtol=0)
+        assert info["run_index"] == i and info["step"] == 1
+    with pytest.raises(ValueError, match="seeds"):
+        load_policy(str(tmp_path), run=("proposed", 0), seeds=3)
+    with pytest.raises(KeyError, match="seed 2"):
+        load_policy(str(tmp_path), run=("proposed", 2))
+    with pytest.raises(FileNotFoundError, match="no trained policy"):
+        load_policy(str(tmp_path / "missing"))
+
+    # the command line exporter on the same checkpoint, and parity with the restored JAX policy
+    export_main([str(tmp_path), "--variant", "latent_only", "--seed", "1", "--out", str(tmp_path / "deploy")])
+    fn, _ = load_policy(str(tmp_path), run=("latent_only", 1))
+    ref = np.asarray(fn({"state": obs["state"], "history": obs["history"]}))
+    for pol in (OnnxPolicy(tmp_path / "deploy"), NumpyPolicy.load(tmp_path / "deploy")):
+        got = pol(np.asarray(obs["history"]), np.asarray(obs["state"]))[0]
+        assert np.max(np.abs(got - ref)) <= TOL

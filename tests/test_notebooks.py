@@ -1,0 +1,54 @@
+"""The notebooks run top to bottom on the CPU (nbclient, a fresh kernel each, tiny configuration)."""
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from omega.utils import CPU_XLA_FLAGS
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+# Fast XLA compiles for the kernel: the tiny runs are all compile, so backend optimisation buys nothing
+# (measured: a cold quickstart compiles about twice as fast with these; results are unchanged).
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def run_notebook(name: str, tmp_path: Path, monkeypatch) -> float:
+    monkeypatch.setenv("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_FLAGS}")  # the kernel inherits the env
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.setenv("OMEGA_QUICKSTART_OUT", str(tmp_path / "quickstart"))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
+    t0 = time.perf_counter()
+    client.execute()  # raises CellExecutionError (with the traceback) if a cell fails
+    elapsed = time.perf_counter() - t0
+    print(f"\n[{name}] executed in {elapsed:.1f} s")
+    return elapsed
+
+
+def outputs_text(nb) -> str:
+    return "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+
+
+def test_kinematics_notebook(tmp_path, monkeypatch):
+    run_notebook("kinematics.ipynb", tmp_path, monkeypatch)
+
+
+def test_quickstart_notebook(tmp_path, monkeypatch):
+    run_notebook("quickstart.ipynb", tmp_path, monkeypatch)
+    assert (tmp_path / "quickstart" / "train" / "checkpoints").is_dir()
+    assert (tmp_path / "quickstart" / "deploy" / "policy.onnx").is_file()
+
+
+@pytest.mark.parametrize("name", ["quickstart.ipynb", "kinematics.ipynb"])
+def test_notebooks_are_committed_without_outputs(name):
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    nbformat.validate(nb)
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
