@@ -81,9 +81,10 @@ def trial_metrics(t, disp, contact, failure, seconds: float, radius: float = SAF
     contact = np.asarray(contact) > 0
     failure = np.maximum.accumulate(np.asarray(failure) > 0)  # a fall ends the trial for good
     lift = np.where(contact[:-1] & ~contact[1:] & ~failure[1:])[0] + 1  # lift-offs before any fall
-    if len(lift) == 0:
+    if len(lift) == 0:  # never hopped: end_s (for plots) is the fall, or the episode end
+        end = float(t[np.argmax(failure)]) if failure.any() else min(float(t[-1]), seconds)
         return dict(survival_s=0.0, msd_m2=float("nan"), first_hop_s=float("nan"), fell=bool(failure.any()),
-                    left_zone=bool((np.abs(disp) > radius).any()), end_s=0.0)
+                    left_zone=bool((np.abs(disp) > radius).any()), end_s=end)
     i0 = int(lift[0])
 
     def first(mask):
@@ -193,7 +194,7 @@ def plot(out: Path, curves: dict, radius: float, seconds: float) -> Path:
             if ter != terrain:
                 continue
             for i, (d, r) in enumerate(zip(disp, rows)):
-                end = np.searchsorted(t, r["end_s"], side="right") if r["survival_s"] > 0 else len(t)
+                end = max(int(np.searchsorted(t, r["end_s"], side="right")), 1)
                 ax.plot(t[:end], d[:end], color=colors[ctrl], lw=1.2, alpha=0.85,
                         label=f"{'SLIP' if ctrl == 'slip' else 'RL (proposed)'}" if i == 0 else None)
                 if end < len(t):
@@ -293,14 +294,21 @@ def main(argv=None):
                     w.writerow([ctrl, terrain, "not run", "", "", "", "", "", a.trials])
                 else:
                     w.writerow([ctrl, terrain, *s["survival_s"], *s["msd_m2"], s["falls"], s["left_zone"], a.trials])
-    write_json(out / "slope.json", {
+    def clean(obj):  # NaN (no hop: no tracking error) → null in JSON
+        if isinstance(obj, dict):
+            return {k: clean(v) for k, v in obj.items()}
+        if isinstance(obj, (list, tuple)):
+            return [clean(v) for v in obj]
+        return None if isinstance(obj, float) and not math.isfinite(obj) else obj
+
+    write_json(out / "slope.json", clean({
         "summary": summary, "per_trial": {f"{c}_{t}": rows for (c, t), rows in results.items()},
         "rl": "run" if policy else "not run", "policy": a.policy, "policy_seed": a.policy_seed, "trials": a.trials,
         "seconds": a.seconds, "safe_radius_m": a.radius, "slope_deg": SLOPE_DEG, "period_s": PERIOD_S,
         "paper": PAPER, "slip_config": {k: (v if isinstance(v, (int, float, bool)) else str(v))
                                         for k, v in SlipConfig().__dict__.items()},
         "wall_seconds": total, "device": jax.devices()[0].device_kind,
-    })
+    }))
     np.savez(out / "trace.npz", t=curves[("slip", "slope")][0], **traces)
     fig = plot(out, curves, a.radius, a.seconds)
     lines = [f"# 10° slope, hold position (2D mode, {a.trials} trials, {a.seconds:g} s, safe zone ±{a.radius:g} m)", "",

@@ -309,9 +309,11 @@ def parallel_sim_check(seconds: float = 2.0, dts=(0.005, 0.002), seed: int = 0) 
 
         def control_step(d, tgt, sub=sub, ix=ix, m=m, mq=mq, pd_step=pd_step):
             def phys(d, _):
+                q_before = d.qpos[mq]
                 d = pd_step(d, tgt)
+                # mjx.step leaves xpos/site_xpos at the configuration it started from (q_before)
                 foot = pm.foot_position_leg_frame(m, d)
-                return d, (jnp.max(pm.closure_error(ix, d.site_xpos)), jnp.linalg.norm(foot - fk(d.qpos[mq])))
+                return d, (jnp.max(pm.closure_error(ix, d.site_xpos)), jnp.linalg.norm(foot - fk(q_before)))
             d, (ce, fe) = jax.lax.scan(phys, d, None, length=sub)
             return d, (ce, fe, jnp.all(jnp.isfinite(d.qpos)))
 
@@ -448,6 +450,48 @@ def _fmt(x, f="{:.3f}"):
     return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f.format(x)
 
 
+AGG_KEYS = ("survival_time_s", "speed_error", "mean_vx", "touchdowns", "torque_corr_after_1_2s", "torque_corr_whole")
+
+
+def stand_in_trials(policy, seconds, command, period, trials: int, sim: dict, kp: float = 20.0, kd: float = 0.5,
+                    action_map_fn=None, motor: MotorModelConfig = MotorModelConfig()):
+    """``trials`` stand-in episodes that differ in the sensor-noise seed. Returns (episodes,
+    per-trial metrics, {key: (mean, std)})."""
+    eps, per = [], []
+    for i in range(trials):
+        ep = run_stand_in(policy, seconds, command, period, kp=kp, kd=kd, action_map=action_map_fn() if action_map_fn else None,
+                          motor=dataclasses.replace(motor, seed=motor.seed + i))
+        ts = torque_similarity(sim, ep)
+        per.append(dict(**episode_metrics(ep, command), stop_reason=ep["stop_reason"], invalid_targets=ep["invalid_targets"],
+                        closure_error_max_mm=ep["closure_error_max"] * 1e3,
+                        torque_corr_after_1_2s=ts["after"]["mean_correlation"], torque_corr_whole=ts["whole"]["mean_correlation"],
+                        torque_similarity=ts))
+        eps.append(ep)
+    agg = {}
+    for k in AGG_KEYS:
+        v = np.array([m[k] for m in per], float)
+        agg[k] = (float(np.nanmean(v)), float(np.nanstd(v))) if np.isfinite(v).any() else (float("nan"), float("nan"))
+    agg["survived"] = (float(np.mean([m["survived"] for m in per])), 0.0)
+    return eps, per, agg
+
+
+def _row(method, status, where, kp=None, kd=None, single=None, agg=None, notes="", trials=1):
+    r = dict(method=method, status=status, where=where, kp=kp, kd=kd, trials=trials, notes=notes)
+    for k in AGG_KEYS + ("survived",):
+        if agg is not None:
+            r[k], r[k + "_std"] = agg[k]
+        elif single is not None and k in single:
+            r[k], r[k + "_std"] = single[k], None
+    return r
+
+
+def _pm(r, k, f):
+    m, sd = r.get(k), r.get(k + "_std")
+    if m is None or (isinstance(m, float) and not math.isfinite(m)):
+        return "—"
+    return f.format(m) + (f" ± {f.format(sd)}" if sd is not None and r.get("trials", 1) > 1 and math.isfinite(sd) else "")
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -458,6 +502,7 @@ def main(argv=None):
     p.add_argument("--seconds", type=float, default=SECONDS, help="episode length [s]")
     p.add_argument("--command", type=float, default=COMMAND_M_S[0], help="commanded forward speed [m/s]")
     p.add_argument("--period", type=float, default=PERIOD_S, help="gait period T [s]")
+    p.add_argument("--trials", type=int, default=5, help="stand-in episodes per setting (sensor-noise seeds; the paper ran 5 robot trials)")
     p.add_argument("--joint-target-policy", default=None, help="folder of a trained joint-target policy (JointTargetEnv)")
     p.add_argument("--train-joint-target", action="store_true", help="train a joint-target policy with the --preset budget if none is given")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="budget for --train-joint-target")
@@ -469,30 +514,42 @@ def main(argv=None):
     enable_compilation_cache()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    command, period = (a.command, 0.0), a.period
+    command, period, n = (a.command, 0.0), a.period, a.trials
     t_start = time.perf_counter()
-    result = {"command_m_s": command, "period_s": period, "seconds": a.seconds, "device": jax.devices()[0].device_kind,
+    result = {"command_m_s": command, "period_s": period, "seconds": a.seconds, "trials": n, "device": jax.devices()[0].device_kind,
               "stand_in": {"model": "omega.physics.parallel_model (planar: base x, z, pitch), 2 ms step",
-                           "motor_model": dataclasses.asdict(MotorModelConfig()), "loop": dataclasses.asdict(LoopConfig())}}
+                           "motor_model": dataclasses.asdict(MotorModelConfig()), "loop": dataclasses.asdict(LoopConfig()),
+                           "fall": f"base height < {FALL_BASE_HEIGHT_M} m (simulator truth) or a safety stop"}}
     rows = []
 
     # ---- row 1: torque mapping
     pol = load_checkpoint_policy(a.policy)
     print(f"[transfer] torque-mapping policy: {pol.info['path']} run {pol.info['run_index']} (iteration {pol.info['iteration']})", flush=True)
     env = HopperEnv(sim_env_config(a.seconds))
+    tm_map = lambda: TorqueMappingActions.from_env_config(env.config)  # noqa: E731
     sim = run_training_sim(env, pol, a.seconds, command, period)
-    real = run_stand_in(pol, a.seconds, command, period, action_map=TorqueMappingActions.from_env_config(env.config))
-    sim_tm = torque_similarity(sim, real)
-    m_sim, m_real = episode_metrics(sim, command), episode_metrics(real, command)
-    result["torque_mapping"] = {"policy": pol.info, "training_sim": m_sim, "stand_in": {**m_real, "stop_reason": real["stop_reason"],
-                                "closure_error_max_mm": real["closure_error_max"] * 1e3}, "torque_similarity": sim_tm}
-    rows.append(dict(method="torque_mapping", status="ran", where="training_sim (template, torque map, PD 200 Hz)", kp=20.0, kd=0.5, **m_sim,
-                     torque_corr_after_1_2s=None, notes=""))
-    rows.append(dict(method="torque_mapping", status="ran", where="stand_in (closed chain, loop 500 Hz)", kp=20.0, kd=0.5, **m_real,
-                     torque_corr_after_1_2s=sim_tm["after"]["mean_correlation"], torque_corr_whole=sim_tm["whole"]["mean_correlation"],
-                     notes=f"stop: {real['stop_reason']}"))
-    print(f"[transfer] torque mapping: sim survival {m_sim['survival_time_s']:.2f} s, stand-in {m_real['survival_time_s']:.2f} s "
-          f"({real['stop_reason']}); torque correlation after 1.2 s {sim_tm['after']['correlation']}, whole {sim_tm['whole']['correlation']}", flush=True)
+    m_sim = episode_metrics(sim, command)
+    eps, per, agg = stand_in_trials(pol, a.seconds, command, period, n, sim, action_map_fn=tm_map)
+    real, sim_tm = eps[0], per[0]["torque_similarity"]
+    eps_i, per_i, agg_i = stand_in_trials(pol, a.seconds, command, period, 1, sim, action_map_fn=tm_map, motor=MotorModelConfig.ideal())
+    result["torque_mapping"] = {"policy": pol.info, "training_sim": m_sim, "stand_in": {"mean_std": agg, "trials": per},
+                                "stand_in_ideal_sensors": per_i[0]}
+    rows.append(_row("torque_mapping", "ran", "training sim (template + torque map, PD 200 Hz, nominal)", 20.0, 0.5, single=m_sim))
+    stops = ", ".join(sorted({str(m["stop_reason"]) for m in per}))
+    rows.append(_row("torque_mapping", "ran", "stand-in (closed chain, loop 500 Hz, motor model)", 20.0, 0.5, agg=agg, trials=n, notes=f"stops: {stops}"))
+    rows.append(_row("torque_mapping", "ran", "stand-in, ideal motor/sensors (no delay, no noise)", 20.0, 0.5, single=per_i[0],
+                     notes=f"stop: {per_i[0]['stop_reason']}"))
+    # control: the nominal pose held (raw action 0) through the same two paths — no policy chaos
+    hold = lambda obs: np.zeros(3)  # noqa: E731
+    sim_h = run_training_sim(env, hold, a.seconds, command, period)
+    _, per_h, _ = stand_in_trials(hold, a.seconds, command, period, 1, sim_h, action_map_fn=tm_map)
+    result["torque_mapping"]["control_nominal_hold"] = {"training_sim": episode_metrics(sim_h, command), "stand_in": per_h[0]}
+    rows.append(_row("control: nominal hold", "ran", "training sim", 20.0, 0.5, single=episode_metrics(sim_h, command),
+                     notes="raw action 0 (no policy): lands, stands, tips over"))
+    rows.append(_row("control: nominal hold", "ran", "stand-in (motor model)", 20.0, 0.5, single=per_h[0], notes=f"stop: {per_h[0]['stop_reason']}"))
+    print(f"[transfer] torque mapping: sim survival {m_sim['survival_time_s']:.2f} s; stand-in {agg['survival_time_s'][0]:.2f} ± "
+          f"{agg['survival_time_s'][1]:.2f} s ({stops}); ideal {per_i[0]['survival_time_s']:.2f} s; torque correlation after 1.2 s "
+          f"{agg['torque_corr_after_1_2s'][0]:.2f}, whole {agg['torque_corr_whole'][0]:.2f}", flush=True)
 
     # ---- row 2: joint-target mapping
     jt_dir = Path(a.joint_target_policy) if a.joint_target_policy else None
@@ -500,41 +557,43 @@ def main(argv=None):
         jt_dir = train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk))
     if jt_dir is None and (out / "joint_target" / "train").is_dir():
         jt_dir = out / "joint_target" / "train"
-    sim_jt = real_jt = None
+    sim_jt = real_jt = sims_jt = None
     if jt_dir is None:
         why = ("no joint-target checkpoint: pass --joint-target-policy DIR or --train-joint-target. HopperEnv has only the "
                "parallel-space PD; experiments.transfer.JointTargetEnv adds the serial-space PD (the hook HopperEnv would need).")
         result["joint_target"] = {"status": "not run", "reason": why}
-        rows.append(dict(method="joint_target", status="not run", where="—", notes=why))
+        rows.append(_row("joint_target", "not run", "—", notes=why))
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
     else:
         pol_jt = load_checkpoint_policy(jt_dir)
         env_jt = JointTargetEnv(sim_env_config(a.seconds))
         sim_jt = run_training_sim(env_jt, pol_jt, a.seconds, command, period)
+        m_sim_jt = episode_metrics(sim_jt, command)
+        jt_map = lambda: joint_target_actions(env_jt)  # noqa: E731
         grid = []
         for kp in JT_KP_GRID:
             for kd in JT_KD_GRID:
-                ep = run_stand_in(pol_jt, a.seconds, command, period, kp=kp, kd=kd, action_map=joint_target_actions(env_jt))
-                grid.append(dict(kp=kp, kd=kd, **episode_metrics(ep, command), stop_reason=ep["stop_reason"],
-                                 invalid_targets=ep["invalid_targets"], _ep=ep))
-        best = max(grid, key=lambda g: (g["survival_time_s"], -np.nan_to_num(g["speed_error"], nan=1e9)))
-        real_jt = best.pop("_ep")
+                e, pt, ag = stand_in_trials(pol_jt, a.seconds, command, period, n, sim_jt, kp=kp, kd=kd, action_map_fn=jt_map)
+                grid.append(dict(kp=kp, kd=kd, mean_std=ag, trials=pt, _ep=e[0]))
+                print(f"[transfer] joint-target stand-in kp {kp:g} kd {kd:g}: survival {ag['survival_time_s'][0]:.2f} s, "
+                      f"speed error {ag['speed_error'][0]:.3f}", flush=True)
+        best = max(grid, key=lambda g: (g["mean_std"]["survival_time_s"][0], -np.nan_to_num(g["mean_std"]["speed_error"][0], nan=1e9)))
+        real_jt = best["_ep"]
+        sims_jt = best["trials"][0]["torque_similarity"]
         for g in grid:
-            g.pop("_ep", None)
-        m_sim_jt = episode_metrics(sim_jt, command)
-        sim_jt_t = torque_similarity(sim_jt, real_jt)
-        result["joint_target"] = {"status": "ran", "policy": pol_jt.info, "training_sim": m_sim_jt, "stand_in_best": best,
-                                  "gain_grid": grid, "torque_similarity_best": sim_jt_t,
-                                  "serial_pd_gains_training": {"kp": np.asarray(env_jt.kp_serial).tolist(), "kd": np.asarray(env_jt.kd_serial).tolist()}}
-        rows.append(dict(method="joint_target", status="ran", where="training_sim (template, serial PD)", kp=None, kd=None, **m_sim_jt,
-                         torque_corr_after_1_2s=None, notes="serial PD^S = motor PD reflected at nominal"))
-        rows.append(dict(method="joint_target", status="ran", where="stand_in (IK^P(FK^S) targets, motor PD)", kp=best["kp"], kd=best["kd"],
-                         **{k: best[k] for k in ("survival_time_s", "survived", "speed_error", "mean_vx", "touchdowns")},
-                         torque_corr_after_1_2s=sim_jt_t["after"]["mean_correlation"],
-                         torque_corr_whole=sim_jt_t["whole"]["mean_correlation"],
-                         notes=f"best of {len(grid)} gain pairs; stop: {best['stop_reason']}"))
-        print(f"[transfer] joint-target: sim survival {m_sim_jt['survival_time_s']:.2f} s; stand-in best (kp {best['kp']}, kd {best['kd']}) "
-              f"{best['survival_time_s']:.2f} s ({best['stop_reason']})", flush=True)
+            g.pop("_ep")
+        result["joint_target"] = {"status": "ran", "policy": pol_jt.info, "training_sim": m_sim_jt, "gain_grid": grid,
+                                  "best_gains": {"kp": best["kp"], "kd": best["kd"]},
+                                  "serial_pd_gains_training": {"kp": np.asarray(env_jt.kp_serial).tolist(), "kd": np.asarray(env_jt.kd_serial).tolist()},
+                                  "serial_action_scale": list(SERIAL_ACTION_SCALE)}
+        paper = next(g for g in grid if g["kp"] == 20.0 and g["kd"] == 0.5)
+        rows.append(_row("joint_target", "ran", "training sim (template + serial PD, nominal)", single=m_sim_jt,
+                         notes="PD^S = motor PD reflected to the serial joints at the nominal pose"))
+        rows.append(_row("joint_target", "ran", "stand-in (IK^P(FK^S) targets, motor PD, best gains)", best["kp"], best["kd"], agg=best["mean_std"],
+                         trials=n, notes=f"best of {len(grid)} gain pairs (survival, then speed error)"))
+        rows.append(_row("joint_target", "ran", "stand-in (IK^P(FK^S) targets, motor PD, paper gains)", 20.0, 0.5, agg=paper["mean_std"], trials=n))
+        print(f"[transfer] joint-target: sim survival {m_sim_jt['survival_time_s']:.2f} s; stand-in best (kp {best['kp']:g}, kd {best['kd']:g}) "
+              f"{best['mean_std']['survival_time_s'][0]:.2f} s", flush=True)
 
     # ---- row 3: parallel simulation
     check = None if a.skip_parallel_check else parallel_sim_check()
@@ -544,15 +603,14 @@ def main(argv=None):
         c5, c2 = check["closed_chain_dt_5ms"], check["closed_chain_dt_2ms"]
         note3 = (f"MJX, random PD targets, 2 s: closure error p95/max {c5['closure_error_mm']['p95']:.1f}/{c5['closure_error_mm']['max']:.1f} mm "
                  f"at 5 ms (finite {c5['finite']}), {c2['closure_error_mm']['p95']:.1f}/{c2['closure_error_mm']['max']:.1f} mm at 2 ms "
-                 f"(finite {c2['finite']}); foot vs FK max {c5['foot_vs_fk_mm']['max']:.0f} / {c2['foot_vs_fk_mm']['max']:.0f} mm; "
+                 f"(finite {c2['finite']}); foot vs FK^P max {c5['foot_vs_fk_mm']['max']:.1f} / {c2['foot_vs_fk_mm']['max']:.1f} mm; "
                  f"physics cost per control step {check['cost_ratio_closed_chain_2ms_vs_template']:.1f}x the template's")
-    rows.append(dict(method="parallel_simulation", status="not trained", where="MJX closed chain", notes=note3))
+    rows.append(_row("parallel_simulation", "not trained", "MJX closed chain", notes=note3))
 
     # ---- outputs
     result["total_seconds"] = time.perf_counter() - t_start
     write_json(out / "transfer.json", result)
-    keys = ["method", "status", "where", "kp", "kd", "survival_time_s", "survived", "speed_error", "mean_vx", "touchdowns",
-            "torque_corr_after_1_2s", "torque_corr_whole", "notes"]
+    keys = ["method", "status", "where", "kp", "kd", "trials"] + [x for k in AGG_KEYS + ("survived",) for x in (k, k + "_std")] + ["notes"]
     with open(out / "transfer.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -562,18 +620,20 @@ def main(argv=None):
              **{f"tm_standin_{k}": v for k, v in real.items() if isinstance(v, np.ndarray)},
              **({f"jt_sim_{k}": v for k, v in sim_jt.items() if isinstance(v, np.ndarray)} if sim_jt else {}),
              **({f"jt_standin_{k}": v for k, v in real_jt.items() if isinstance(v, np.ndarray)} if real_jt else {}))
-    figs = plot_all(out, sim, real, "training simulation (HopperEnv τ^P)", "stand-in (closed chain, loop τ^P)", sim_jt, real_jt, sim_tm,
-                    result.get("joint_target", {}).get("torque_similarity_best"))
-    lines = [f"# Transfer to the closed-chain stand-in (2D, flat; command {command[0]} m/s, T = {period} s, {a.seconds:g} s)", "",
+    figs = plot_all(out, sim, real, "training simulation (HopperEnv τ^P)", "stand-in (closed chain, loop τ^P), trial 0", sim_jt, real_jt,
+                    sim_tm, sims_jt)
+    lines = [f"# Transfer to the closed-chain stand-in (2D, flat; command {command[0]} m/s, T = {period} s, {a.seconds:g} s episodes)", "",
+             f"Stand-in rows: mean ± std over {n} trials (sensor-noise seeds). Torque correlation: Pearson, per motor then averaged, of "
+             f"the 50 Hz τ^P traces (training sim vs stand-in), over the time both are alive, after {SIMILARITY_AFTER_S} s and over the whole window.", "",
              "| method | status | where | Kp | Kd | survival [s] | speed error [m/s] | mean v_x [m/s] | touchdowns | torque corr. after 1.2 s | torque corr. whole | notes |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['status']} | {r['where']} | {_fmt(r.get('kp'), '{:g}')} | {_fmt(r.get('kd'), '{:g}')} | "
-                     f"{_fmt(r.get('survival_time_s'), '{:.2f}')} | {_fmt(r.get('speed_error'))} | {_fmt(r.get('mean_vx'))} | "
-                     f"{_fmt(r.get('touchdowns'), '{:d}')} | {_fmt(r.get('torque_corr_after_1_2s'), '{:.2f}')} | "
-                     f"{_fmt(r.get('torque_corr_whole'), '{:.2f}')} | {r.get('notes', '')} |")
+                     f"{_pm(r, 'survival_time_s', '{:.2f}')} | {_pm(r, 'speed_error', '{:.3f}')} | {_pm(r, 'mean_vx', '{:.3f}')} | "
+                     f"{_pm(r, 'touchdowns', '{:.1f}')} | {_pm(r, 'torque_corr_after_1_2s', '{:.2f}')} | "
+                     f"{_pm(r, 'torque_corr_whole', '{:.2f}')} | {r.get('notes', '')} |")
     s, span = _similarity_span(sim_tm)
-    lines += ["", f"Torque similarity (torque mapping, {span}, {s['samples']} common 50 Hz samples): correlation per motor "
+    lines += ["", f"Torque similarity (torque mapping, trial 0, {span}, {s['samples']} common 50 Hz samples): correlation per motor "
               + ", ".join(_fmt(x, "{:.2f}") for x in s["correlation"]) + "; RMS difference [N·m] "
               + ", ".join(_fmt(x, "{:.2f}") for x in s["rms_diff_nm"]) + " (RMS of the simulated torque "
               + ", ".join(_fmt(x, "{:.2f}") for x in s["rms_sim_nm"]) + ").",
@@ -581,7 +641,7 @@ def main(argv=None):
               f"Policy: {pol.info['path']} (iteration {pol.info['iteration']}). Wall time {result['total_seconds'] / 60:.1f} min.", "",
               *[f"![{f.stem}]({f.name})" for f in figs]]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[:4 + len(rows)]))
+    print("\n".join(lines[:6 + len(rows)]))
     print(f"[transfer] wrote {out}/summary.md, transfer.json, transfer.csv, {', '.join(f.name for f in figs)}")
 
 

@@ -177,3 +177,59 @@ def test_fake_imu_staleness_and_bad_samples():
         FakeImu(fail_after=0).read()  # never delivered a sample
     with pytest.raises(ImuError):
         FakeImu(rpy=(0.0, float("nan"), 0.0)).read()
+
+
+# ------------------------------------------------------------------ the deployment loop, end to end
+
+
+@pytest.fixture(scope="module")
+def numpy_policy():
+    """Random weights at the hopper's sizes, through the export path, as on the robot."""
+    from omega.deploy.export import NumpyPolicy, PolicyWeights
+
+    rng = np.random.default_rng(0)
+    layer = lambda i, o, g=0.3: (rng.normal(0, g / np.sqrt(i), (i, o)).astype(np.float32), np.zeros(o, np.float32))  # noqa: E731
+    obs, hist = 17, 5
+    w = PolicyWeights(encoder=[layer(obs * hist, 32)], latent=layer(32, 4), velocity=layer(32, 3), contact=layer(32, 1),
+                      actor=[layer(4 + 3 + obs, 32)], actor_out=layer(32, 3), obs_mean=np.zeros(obs, np.float32),
+                      obs_std=np.ones(obs, np.float32), obs_clip=10.0, normalize=True, variant=np.ones(2, np.float32),
+                      activation="elu", history_len=hist)
+    return NumpyPolicy(w)
+
+
+def test_deployment_loop_on_simulated_motors(rig, numpy_policy):
+    """omega.deploy.loop.DeploymentLoop driving the CAN backend: runs, then stops safely when a
+    motor stops answering or the IMU goes silent."""
+    from omega.deploy.ak60 import RobotBackend
+    from omega.deploy.loop import DeploymentLoop, LoopConfig
+
+    motors, sim = rig
+    motors.timeout_s = 0.02
+    motors.enable()
+    cfg = LoopConfig(pd_hz=250.0, velocity_source="driver")
+    robot = RobotBackend(motors, FakeImu(), pd_dt=1 / 250.0, realtime=False)
+    loop = DeploymentLoop(numpy_policy.action, robot, cfg, command=(0.2, 0.0), period=0.4)
+    out = loop.run(0.1)
+    assert out["stopped"] is None and loop.policy_steps == 5 and robot.stop_reason is None
+    assert out["obs"].shape == (5, 17) and np.all(np.isfinite(out["tau"]))
+    np.testing.assert_allclose(out["obs"][0, 14:], [0.3] * 3)  # a_{t-1} starts at the nominal pose
+    assert sum(isinstance(c, MitCommand) for _, c in sim.received) == 3 * 25  # one command per motor per tick
+
+    sim.mute(2)  # a motor stops answering
+    out = loop.run(1.0)
+    assert out["stopped"] == "nonfinite" and "MotorTimeout" in robot.stop_reason
+    time.sleep(0.05)
+    assert not sim.motors[1].enabled and not sim.motors[3].enabled  # the others were disabled
+    assert sim.motors[1].torque == pytest.approx(0.0, abs=Q["torque"])
+
+    sim.mute(2, False)  # the IMU goes silent
+    motors.reset_stop()
+    motors.enable()
+    ticks = itertools.count()
+    imu = FakeImu(fail_after=3, max_age_s=0.03, clock=lambda: 0.02 * next(ticks))  # each clock read = 20 ms
+    loop = DeploymentLoop(numpy_policy.action, RobotBackend(motors, imu, pd_dt=1 / 250.0, realtime=False), cfg)
+    out = loop.run(1.0)
+    assert out["stopped"] == "nonfinite" and "ImuTimeout" in motors.stop_reason
+    assert out["ticks"] == 4  # three ticks with samples; the fourth finds the newest one too old and trips
+    time.sleep(0.05)
+    assert not any(m.enabled for m in sim.motors.values())

@@ -300,3 +300,28 @@ def test_checkpoint_policy_matches_make_policy(tmp_path):
     assert np.max(np.abs(np.asarray(ref))) > 1e-4  # a non-trivial output
     with pytest.raises(ValueError):
         load_checkpoint_policy(tmp_path, variant="latent_only")
+
+
+@pytest.mark.parametrize("planar", [True, False])
+def test_stand_in_sensors_agree_with_mujoco(planar):
+    """Ideal sensors read what MuJoCo itself computes: the base orientation (xquat after
+    mj_kinematics), the body-frame angular rate (mj_objectVelocity, local) and the hinge angles."""
+    import mujoco
+
+    b = StandInBackend(planar=planar, motor=MotorModelConfig.ideal(), init_pitch_rad=0.2, init_roll_rad=0.0 if planar else -0.1)
+    rng = np.random.default_rng(2)
+    b.data.qvel[:] = rng.normal(0.0, 1.0, b.model.nv)
+    for _ in range(5):
+        b.send_torques(rng.uniform(-3, 3, 3))
+        b.step()
+    s = b.read_sensors()
+    mujoco.mj_kinematics(b.model, b.data)
+    quat = b.data.xquat[b.index.base_body]
+    assert min(np.linalg.norm(s.imu_quat - quat), np.linalg.norm(s.imu_quat + quat)) < 1e-9
+    vel = np.zeros(6)
+    mujoco.mj_comPos(b.model, b.data)
+    mujoco.mj_comVel(b.model, b.data)
+    mujoco.mj_objectVelocity(b.model, b.data, mujoco.mjtObj.mjOBJ_BODY, b.index.base_body, vel, 1)
+    np.testing.assert_allclose(s.imu_gyro, vel[:3], atol=1e-9)
+    np.testing.assert_allclose(s.motor_pos, b.data.qpos[b.index.motor_qpos], atol=0)
+    assert s.time_s == pytest.approx(5 * 0.002)

@@ -15,7 +15,7 @@ from omega.agents.normalization import init_obs_stats
 from omega.agents.toy_env import ToyHopEnv
 from omega.agents.train import make_trainer
 from omega.agents.variants import VARIANTS, variant_array
-from omega.deploy.export import (HistoryBuffer, NumpyPolicy, OnnxPolicy, PolicyWeights, export_policy,
+from omega.deploy.export import (NumpyPolicy, OnnxPolicy, PolicyWeights, export_policy,
                                  main as export_main, measure_latency)
 from omega.evaluation import make_policy
 from omega.physics.config import EnvConfig
@@ -119,12 +119,6 @@ def test_weights_roundtrip_and_motor_targets(tmp_path, pieces):
         PolicyWeights.from_params(params, stats, VARIANTS["proposed"], activation="gelu")
 
 
-def test_history_buffer_matches_env_convention():
-    buf = HistoryBuffer(3, 2)
-    np.testing.assert_array_equal(buf.push(np.array([1.0, 1.0])), [[1, 1]] * 3)  # reset: tiled
-    np.testing.assert_array_equal(buf.push(np.array([2.0, 2.0])), [[1, 1], [1, 1], [2, 2]])  # newest last
-
-
 # ------------------------------------------------------------------ load_policy on a sweep checkpoint
 
 
@@ -169,3 +163,38 @@ def test_load_policy_restores_the_requested_run(tmp_path):
     for pol in (OnnxPolicy(tmp_path / "deploy"), NumpyPolicy.load(tmp_path / "deploy")):
         got = pol(np.asarray(obs["history"]), np.asarray(obs["state"]))[0]
         assert np.max(np.abs(got - ref)) <= TOL
+
+
+def test_robot_side_modules_run_without_jax(tmp_path, pieces):
+    """export.py, ak60.py and imu.py load and run with JAX and flax unimportable (as on the Pi).
+    Loaded by file path: the omega.deploy package itself is not what runs on the robot."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cfg, nets, params, stats = pieces[1.0]
+    export_policy(tmp_path, params, stats, variant_array("proposed"))
+    deploy = Path(__file__).resolve().parents[1] / "omega" / "deploy"
+    script = f"""
+import importlib.util, sys
+import numpy as np
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('jax', 'jaxlib', 'flax', 'omega'):
+            raise ImportError('blocked on the robot: ' + name)
+sys.meta_path.insert(0, Block())
+def load(name):
+    spec = importlib.util.spec_from_file_location('robot_' + name, r'{deploy}/' + name + '.py')
+    m = importlib.util.module_from_spec(spec); sys.modules[spec.name] = m; spec.loader.exec_module(m); return m
+ex, ak, imu = load('export'), load('ak60'), load('imu')
+h, s = np.zeros(({H}, {OBS}), np.float32), np.zeros({OBS}, np.float32)
+a1 = ex.NumpyPolicy.load(r'{tmp_path}')(h, s)[0]
+a2 = ex.OnnxPolicy(r'{tmp_path}')(h, s)[0]
+assert np.max(np.abs(a1 - a2)) < 1e-5
+assert ak.unpack_command(ak.pack_command(ak.MitCommand(torque=1.0))).torque > 0.99
+imu.FakeImu().read()
+assert not any(m.split('.')[0] in ('jax', 'flax') for m in sys.modules)
+print('ok')
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr

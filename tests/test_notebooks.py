@@ -1,6 +1,5 @@
 """The notebooks run top to bottom on the CPU (nbclient, a fresh kernel each, tiny configuration)."""
 
-import os
 import time
 from pathlib import Path
 
@@ -14,7 +13,7 @@ pytest.importorskip("ipykernel")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 # Fast XLA compiles for the kernel: the tiny runs are all compile, so backend optimisation buys nothing
-# (measured: a cold quickstart compiles about twice as fast with these; results are unchanged).
+# (measured on 2 cores: the quickstart's programs compiled cold in 124 s instead of 189 s; same numbers).
 FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
@@ -22,7 +21,6 @@ def run_notebook(name: str, tmp_path: Path, monkeypatch) -> float:
     monkeypatch.setenv("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_FLAGS}")  # the kernel inherits the env
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.setenv("OMEGA_QUICKSTART_OUT", str(tmp_path / "quickstart"))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
@@ -31,10 +29,6 @@ def run_notebook(name: str, tmp_path: Path, monkeypatch) -> float:
     elapsed = time.perf_counter() - t0
     print(f"\n[{name}] executed in {elapsed:.1f} s")
     return elapsed
-
-
-def outputs_text(nb) -> str:
-    return "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
 
 
 def test_kinematics_notebook(tmp_path, monkeypatch):

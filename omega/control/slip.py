@@ -7,25 +7,29 @@ Controller (:func:`slip_control`, pure and jittable over :class:`SlipState`). Ev
 and velocities q̇^P (encoders), IMU roll/pitch/yaw and body angular velocity, and its own clock —
 and outputs motor torques τ^P:
 
-* leg state from the kinematics: foot p = FK^P(q^P) in the leg frame, ṗ = J^P q̇^P (J^P from
-  :func:`omega.kin.jacobian` at the measured motor angles), leg length l = |p|, rate l̇ = u·ṗ;
+* leg state from the kinematics: foot p = FK^P(q^P) in the leg frame, ṗ = J^P q̇^P (J^P as
+  :func:`omega.kin.jacobian`, at the measured motor angles), leg length l = |p|, rate l̇ = u·ṗ;
 * flight/stance state machine from the leg compression L0 − l: touchdown when the compression
   exceeds ``touchdown_compression_m`` after at least ``min_flight_s`` in flight, lift-off when it
   falls below ``liftoff_compression_m`` while the leg extends, after at least ``min_stance_s``;
 * velocity estimate (how a robot without a velocity sensor does it): in stance the foot is fixed
   on the ground, so the hip velocity is v = −d/dt(R p) = −R(ω × p + ṗ) (R the IMU tilt, heading
-  frame); it is low-pass filtered (``velocity_filter_s``). In flight the estimate is propagated
-  ballistically (horizontal constant, vertical −g). Hip height: −(R p)_z in stance, integrated
-  in flight. Position: odometry (the estimate integrated), used by the position-hold loop;
+  frame). A first-order observer predicts v with the commanded leg force (the ground pushes the
+  robot with −R F on a light leg, plus gravity) and corrects toward that measurement with time
+  constant ``velocity_filter_s``, so the estimate has no filter lag. In flight it is propagated
+  ballistically (horizontal constant, vertical −g). Hip height: −(R p)_z in stance, integrated in
+  flight. Position: odometry (the estimate integrated), used by the position-hold loop;
 * stance: virtual leg spring F = k (L0 − l) − c l̇ along the leg; during the extension half of
   stance (l̇ > 0) an energy-pumping force k_E (E_des − E) along the leg, with the SLIP energy
   E = ½ m |v|² + m g h + ½ k (L0 − l)² and E_des = m g h_apex + ½ m |v_des|²; attitude PD
   τ_body = −kp (roll, pitch) − kd (ω_x, ω_y) applied as a hip torque (a foot force ⊥ the leg);
-* flight: the same spring holds the leg at L0; Raibert foot placement, foot offset
-  ``T_stance/2 · v − k_r (v_des − v)`` in the gravity-aligned heading frame (T_stance = measured
-  duration of the previous stances, filtered), with the desired speed from a position loop
-  ``v_des = v_cmd + k_p (x_hold − x̂)``; the leg angle is driven there by a hip-torque PD
-  (kp, kd) on the absolute leg angle;
+* flight: a length PD holds the leg at L0 (softer and better damped than the stance spring: the
+  leg is light and the command may be delayed by the episode latency); Raibert foot placement,
+  foot offset ``T_stance/2 · v − k_r (v_des − v)`` in the gravity-aligned heading frame
+  (T_stance = measured duration of the previous stances, filtered), with the desired speed from
+  a position loop ``v_des = v_cmd + k_p (x_hold − x̂)``; the leg angle is driven there by a
+  hip-torque PD (kp, kd) on the absolute leg angle (the MATLAB model moves a massless leg
+  kinematically; here the hip torque's reaction also turns the body);
 * foot forces to motor torques τ^P = (J^P)ᵀ F, clipped by the AK60-6 envelope at the measured
   motor speed.
 
@@ -35,6 +39,15 @@ command (delayed by the episode's sampled latency, in PD periods, like the polic
 the AK60-6 envelope with the episode's motor strength, τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P into the template
 joints, ``mjx.step`` on the episode's randomized model. Observation, failure detection and pushes
 are the env's (``env._observe``, ``env._push``), so evaluation code reads the same ``info``.
+
+Deviations from the reference numbers (measured on this model, 2D mode, flat ground):
+* energy-pumping gain 30 N/J instead of 5: with k_E = 5 and the virtual damper c = 10 the robot
+  loses more energy per hop (damper, leg touchdown impact, soft contact) than the pump restores;
+  it makes 2 low hops (apex ≈ 0.48 m) and falls within about 1 s. (The MATLAB stance model applies
+  no damping at all; ``damping_n_s_m=0`` with k_E = 5 does hop, apex ≈ 0.54 m, but 2–3 of 5
+  randomized episodes fall within 4 s.)
+* flight leg-length PD (300 N/m, 12 N·s/m), the debounce times, thresholds and filters: not in
+  the reference (its leg is massless); chosen as named in :class:`SlipConfig`.
 
 Frames: leg frame = body frame at the hip-plane centre, z up (omega.kin); "heading frame" =
 world rotated by the IMU yaw (gravity-aligned), where velocities, commands and foot offsets live.
@@ -56,11 +69,11 @@ from omega.kin import (
     ParallelLeg,
     fk_unchecked,
     ik_jacobian,
-    jacobian,
     parallel_to_serial_torque,
     serial_to_parallel,
 )
 from omega.physics import robot as rb
+from omega.physics.env import _quat_to_rpy
 
 GRAVITY_M_S2 = 9.81
 
@@ -85,9 +98,8 @@ class SlipConfig:
     flight_length_kp_n_m: float = 300.0  # chosen
     flight_length_kd_n_s_m: float = 12.0  # chosen
     # energy pumping in the extension half of stance (ref: gain 5, apex 0.55 m)
-    # ref: "gain 5" [N of leg force per J of energy error] (the MATLAB model is lossless apart from
-    # the floor); chosen 30 here: with 5 the virtual damper and the leg's touchdown losses win and
-    # the robot stops hopping after 2 hops (measured, see tests/test_slip.py and the report)
+    # ref: "gain 5" [N of leg force per J of energy error]; chosen 30: with 5 the losses win and the
+    # robot stops hopping after 2 hops (see the module docstring, "Deviations")
     pump_gain_n_per_j: float = 30.0
     apex_height_m: float = 0.55  # ref: desired apex height (hip above the ground)
     max_pump_force_n: float = 60.0  # chosen: bound on |pumping force|
@@ -111,7 +123,7 @@ class SlipConfig:
     min_flight_s: float = 0.04  # chosen: debounce
     min_stance_s: float = 0.04  # chosen: debounce
     # estimation (chosen)
-    velocity_filter_s: float = 0.02  # chosen: first-order low-pass time constant of v̂ in stance
+    velocity_filter_s: float = 0.02  # chosen: stance observer's correction time constant [s]
     stance_duration_filter: float = 0.5  # chosen: weight of the newest stance in T̂_stance
     sensor_noise: bool = True  # apply the env's sensor-noise model to q^P, rpy, ω (as the policy sees)
 
@@ -137,7 +149,7 @@ class SlipState:
     apex: jnp.ndarray  # () highest estimated height in the current/last flight [m]
     v_des: jnp.ndarray  # (2,) desired speed (heading frame) of the last update [m/s]
     tau_cmd: jnp.ndarray  # (3,) last commanded motor torques [N·m]
-    force: jnp.ndarray  # (3,) last commanded foot force, heading frame [N] (velocity observer)
+    force: jnp.ndarray  # (3,) foot force of the last torque command, heading frame [N] (velocity observer)
     tau_buf: jnp.ndarray  # (MAX_LATENCY_SUBSTEPS + 1, 3) command history, newest first
     rng: jnp.ndarray
 
@@ -174,13 +186,11 @@ def _rot_z(a):
 
 
 def leg_jacobian(q: jnp.ndarray, leg: ParallelLeg = DEFAULT_LEG) -> jnp.ndarray:
-    """J^P = ∂x/∂q at motor angles ``q`` (:func:`omega.kin.jacobian`). Where a measured angle lies
-    just outside the motor range (``jacobian`` then returns NaN) the same closed form is
-    evaluated without the range check, so the controller never outputs NaN torques."""
-    j = jacobian(q, leg)
+    """J^P = ∂x/∂q = (∂IK^P/∂x)⁻¹ at x = FK^P(q), the closed form of :func:`omega.kin.jacobian`
+    (equal to it inside the motor range, tests/test_slip.py) but without its motor-range check:
+    a measured angle a little outside the range (sensor noise) must not give NaN torques."""
     x, _ = fk_unchecked(q, leg)
-    j_unchecked = jnp.linalg.inv(ik_jacobian(x, leg))
-    return jnp.where(jnp.all(jnp.isfinite(j)), j, j_unchecked)
+    return jnp.linalg.inv(ik_jacobian(x, leg))
 
 
 def torques_from_foot_force(force: jnp.ndarray, q: jnp.ndarray, qd: jnp.ndarray,
@@ -289,12 +299,13 @@ def slip_control(cfg: SlipConfig, st: SlipState, q, qd, rpy, omega, command, dt)
     force = f_axial + jnp.where(new_stance, f_att, f_place)
     tau = rb.clip_motor_torque(jac.T @ force, qd, 1.0)
     tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)
+    force_applied = jnp.linalg.solve(jac.T, tau)  # the foot force the clipped torques give
 
     new = st.replace(
         stance=new_stance.astype(jnp.float32), phase_time=phase_time, time=st.time + dt, vel=vel,
         height=height, pos=pos, stance_duration=stance_duration,
         hops=st.hops + liftoff.astype(jnp.int32), apex=apex, v_des=v_des, tau_cmd=tau,
-        force=jnp.where(new_stance, r_tilt @ force, 0.0),
+        force=jnp.where(new_stance & jnp.all(jnp.isfinite(force_applied)), r_tilt @ force_applied, 0.0),
     )
     return tau, new
 
@@ -306,8 +317,6 @@ def _measure(env, data, params, key, cfg: SlipConfig):
     """What the robot measures: motor angles/velocities (encoders) and IMU, with the env's noise
     model; plus the true parallel state for the physics. Velocities q̇^P are taken noise-free
     (the env's noise model has no velocity term)."""
-    from omega.physics.env import _quat_to_rpy
-
     qs, qds = env.serial_state(data.qpos, data.qvel)
     pst = serial_to_parallel(qs, qds, params.leg)
     _, quat, _, ang = env.base_pose(data.qpos, data.qvel)

@@ -23,7 +23,8 @@ computer, τ sent to the motors directly. :meth:`MotorBackend.send_torques` send
 commands (Kp = Kd = 0); :meth:`MotorBackend.send_mit` can instead hand the PD to the motor.
 :meth:`MotorBackend.step` is the call for the loop: it never raises, and answers ``stop=True``
 (after commanding zero torque and disabling the motors) when a motor stops answering, reports a
-fault or returns non-finite numbers.
+fault or returns non-finite numbers. :class:`RobotBackend` puts motors and IMU behind
+:class:`omega.deploy.loop.Backend`, so :class:`omega.deploy.loop.DeploymentLoop` runs the robot.
 
 :class:`SimulatedAK60` answers frames like an AK60-6 on any python-can bus (tests use
 ``interface='virtual'``; also useful as a bench stand-in on ``vcan0``).
@@ -36,7 +37,7 @@ import dataclasses
 import math
 import threading
 import time
-from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence
+from typing import Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -281,9 +282,19 @@ class MotorBackend(abc.ABC):
                 raise MotorError("non-finite motor state")
             return LoopStep(states, False, "")
         except Exception as e:  # noqa: BLE001 - the loop must get a stop flag, whatever went wrong
-            self._stopped = f"{type(e).__name__}: {e}"
-            self._safe_shutdown()
+            self.emergency_stop(f"{type(e).__name__}: {e}")
             return LoopStep(self.read_states(), True, self._stopped)
+
+    @property
+    def stop_reason(self) -> Optional[str]:
+        """Why the motors were stopped (None while running)."""
+        return self._stopped
+
+    def emergency_stop(self, reason: str) -> None:
+        """Zero torque, disable, and latch the stop (also for failures outside the motors)."""
+        if self._stopped is None:
+            self._stopped = reason
+            self._safe_shutdown()
 
     def _safe_shutdown(self) -> None:
         try:
@@ -536,3 +547,56 @@ class SimulatedAK60:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+# ----------------------------------------------------------- backend of omega.deploy.loop
+
+
+class RobotBackend:
+    """The real hopper as an :class:`omega.deploy.loop.Backend`: motors (an :class:`AK60Backend`, or
+    any :class:`MotorBackend`) plus an IMU (:class:`omega.deploy.imu.ImuReader`), on the wall clock.
+
+    ``read_sensors`` returns the motors' latest replies and the newest IMU sample; ``send_torques``
+    is :meth:`MotorBackend.step`; ``step`` sleeps until the next PD tick (``realtime=False``: no
+    sleeping, for tests and bench runs). Any failure — a motor timeout or fault, an IMU timeout or
+    bad sample — latches an emergency stop (zero torque, motors disabled, ``stop_reason`` set) and
+    from then on the sensors read NaN, so the loop's safety check trips ('nonfinite') and the loop
+    ends. The motors must be enabled (and zeroed at the calibration pose) before the loop starts.
+    """
+
+    def __init__(self, motors: MotorBackend, imu, pd_dt: float = 0.002, realtime: bool = True,
+                 clock: Callable[[], float] = time.monotonic):
+        self.motors, self.imu, self.pd_dt, self.realtime, self.clock = motors, imu, float(pd_dt), realtime, clock
+        self._t0: Optional[float] = None
+        self._ticks = 0
+
+    @property
+    def stop_reason(self) -> Optional[str]:
+        return self.motors.stop_reason
+
+    def read_sensors(self):
+        from omega.deploy.loop import Sensors, rpy_to_quat
+
+        now = self.clock()
+        if self._t0 is None:
+            self._t0 = now
+        try:
+            sample = self.imu.read()
+            rpy, gyro = np.asarray(sample.rpy, np.float64), np.asarray(sample.ang_vel, np.float64)
+        except Exception as e:  # noqa: BLE001 - an unusable IMU stops the robot
+            self.motors.emergency_stop(f"{type(e).__name__}: {e}")
+            rpy = gyro = np.full(3, np.nan)
+        s = self.motors.read_states()
+        q = np.full(self.motors.num_motors, np.nan) if self.motors.stop_reason else np.array(s.q, np.float64)
+        quat = rpy_to_quat(*rpy) if np.all(np.isfinite(rpy)) else np.full(4, np.nan)
+        return Sensors(time_s=now - self._t0, motor_pos=q, imu_quat=quat, imu_gyro=gyro, motor_vel=np.array(s.qd, np.float64))
+
+    def send_torques(self, tau) -> None:
+        self.motors.step(tau)
+
+    def step(self) -> None:
+        self._ticks += 1
+        if self.realtime and self._t0 is not None:
+            wait = self._t0 + self._ticks * self.pd_dt - self.clock()
+            if wait > 0:
+                time.sleep(wait)

@@ -171,13 +171,19 @@ class PolicyWeights:
                        activation=h["activation"], history_len=h["history_len"], meta=h["meta"])
 
     def motor_targets(self, action: np.ndarray) -> np.ndarray:
-        """Raw action -> desired motor angles [rad], as the training env maps it
-        (``nominal + scale · action`` clipped to the motor range; numbers from ``meta['action']``)."""
-        a = self.meta.get("action")
-        if not a:
-            raise ValueError("these weights carry no action mapping (export with env_config=...)")
-        q = np.float32(a["nominal_motor_rad"]) + np.float32(a["action_scale_rad"]) * np.asarray(action, np.float32)
-        return np.clip(q, a["motor_min_rad"], a["motor_max_rad"]).astype(np.float32)
+        """Raw action -> desired motor angles [rad] (:func:`motor_targets` with ``meta['action']``)."""
+        return motor_targets(action, self.meta.get("action"))
+
+
+def motor_targets(action: np.ndarray, action_map: Optional[Mapping[str, float]]) -> np.ndarray:
+    """Raw action -> desired motor angles [rad], as the training env maps it: ``nominal + scale ·
+    action`` clipped to the motor range. ``action_map`` is the ``'action'`` entry of the exported
+    metadata (``policy.json``, ``OnnxPolicy.meta``, ``PolicyWeights.meta``)."""
+    a = action_map
+    if not a:
+        raise ValueError("no action mapping: export with env_config=... to record it")
+    q = np.float32(a["nominal_motor_rad"]) + np.float32(a["action_scale_rad"]) * np.asarray(action, np.float32)
+    return np.clip(q, a["motor_min_rad"], a["motor_max_rad"]).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------- NumPy
@@ -239,6 +245,10 @@ class NumpyPolicy:
         action = y @ w.actor_out[0] + w.actor_out[1]
         contact = 1 / (1 + np.exp(-contact_logit))
         return action, velocity, contact
+
+    def action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """``obs_dict -> raw action``, the policy interface of :class:`omega.deploy.loop.DeploymentLoop`."""
+        return self(obs["history"], obs["state"])[0]
 
 
 # ----------------------------------------------------------------------------------------- ONNX
@@ -366,6 +376,10 @@ class OnnxPolicy:
             return action[0], velocity[0], contact[0]
         return action, velocity, contact
 
+    def action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """``obs_dict -> raw action``, the policy interface of :class:`omega.deploy.loop.DeploymentLoop`."""
+        return self(obs["history"], obs["state"])[0]
+
 
 # ----------------------------------------------------------------------------------- the whole
 
@@ -410,43 +424,6 @@ def export_policy(out_dir: str | os.PathLike, params: Mapping[str, Any], obs_sta
     (out / META_FILE).write_text(json.dumps(info, indent=1))
     paths["json"] = out / META_FILE
     return paths
-
-
-def gait_phase(t: float, period: float) -> float:
-    """The env's phase φ at ``t`` seconds since the start of hopping: −2π … 2π over one period
-    (φ < 0 stance, φ > 0 swing)."""
-    return float(-2.0 * np.pi + 4.0 * np.pi * np.mod(t / period, 1.0))
-
-
-def build_observation(q_motor, rpy, ang_vel, phase: float, command, period: float, prev_target) -> np.ndarray:
-    """o_t (17,) in the env's layout (:data:`OBSERVATION_LAYOUT`): motor angles [rad], base
-    roll/pitch/yaw [rad], body-frame angular velocity [rad/s], cos φ, sin φ, command v_x, v_y
-    [m/s, yaw frame], period T [s], previous motor targets a_{t−1} [rad] (not the raw action)."""
-    return np.concatenate([np.asarray(q_motor, np.float32).reshape(3), np.asarray(rpy, np.float32).reshape(3),
-                           np.asarray(ang_vel, np.float32).reshape(3), np.array([np.cos(phase), np.sin(phase)], np.float32),
-                           np.asarray(command, np.float32).reshape(2), np.array([period], np.float32),
-                           np.asarray(prev_target, np.float32).reshape(3)]).astype(np.float32)
-
-
-class HistoryBuffer:
-    """The encoder's observation history on the robot, as the env keeps it: H rows, newest last,
-    filled with the first observation at reset."""
-
-    def __init__(self, history_len: int, obs_size: int):
-        self.buf = np.zeros((history_len, obs_size), np.float32)
-        self.started = False
-
-    def push(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, np.float32)
-        if not self.started:
-            self.buf[:] = obs
-            self.started = True
-        else:
-            self.buf = np.concatenate([self.buf[1:], obs[None]], axis=0)
-        return self.buf
-
-    def reset(self) -> None:
-        self.started = False
 
 
 def measure_latency(policy, history: np.ndarray, state: np.ndarray, repeats: int = 1000,
