@@ -222,7 +222,7 @@ def test_deployment_loop_on_simulated_motors(rig, numpy_policy):
     assert not sim.motors[1].enabled and not sim.motors[3].enabled  # the others were disabled
     assert sim.motors[1].torque == pytest.approx(0.0, abs=Q["torque"])
 
-    sim.mute(2, False)  # the IMU goes silent
+    sim.reset()  # the IMU goes silent (motors back at rest: they coasted on after the stop)
     motors.reset_stop()
     motors.enable()
     ticks = itertools.count()

@@ -481,6 +481,12 @@ class SimulatedAK60:
         with self._lock:
             self.motors[motor_id].muted = muted
 
+    def reset(self) -> None:
+        """Every motor back at rest at position 0, disabled, answering, no fault."""
+        with self._lock:
+            for mid in self.motors:
+                self.motors[mid] = _SimMotor()
+
     def set_error(self, motor_id: int, code: int) -> None:
         with self._lock:
             self.motors[motor_id].error = code
