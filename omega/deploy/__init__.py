@@ -7,32 +7,18 @@
     log = DeploymentLoop(policy, backend, LoopConfig(), command=(0.2, 0.0), period=0.38).run(10.0, truth=backend.truth)
 """
 
-from omega.deploy.loop import (
-    Backend,
-    CheckpointPolicy,
-    DeploymentLoop,
-    JointTargetActions,
-    LoopConfig,
-    ObservationBuilder,
-    Safety,
-    Sensors,
-    StandInBackend,
-    TorqueMappingActions,
-    gait_phase,
-    load_checkpoint_policy,
-    quat_to_rpy,
-    rpy_to_quat,
-    tilt_angle,
-)
-from omega.deploy.motor_model import (
-    DelayLine,
-    MotorModel,
-    MotorModelConfig,
-    clamp_to_envelope,
-    encoder_lsb_rad,
-    envelope_limit,
-    quantize_angle,
-)
+# Lazy attributes: ``omega.deploy.export``, ``.ak60`` and ``.imu`` must import on the robot
+# computer without JAX, so this package imports the (JAX-using) loop only when asked for.
+_LAZY = {"Backend": "loop", "CheckpointPolicy": "loop", "DeploymentLoop": "loop", "JointTargetActions": "loop", "LoopConfig": "loop", "ObservationBuilder": "loop", "Safety": "loop", "Sensors": "loop", "StandInBackend": "loop", "TorqueMappingActions": "loop", "gait_phase": "loop", "load_checkpoint_policy": "loop", "quat_to_rpy": "loop", "rpy_to_quat": "loop", "tilt_angle": "loop", "DelayLine": "motor_model", "MotorModel": "motor_model", "MotorModelConfig": "motor_model", "clamp_to_envelope": "motor_model", "encoder_lsb_rad": "motor_model", "envelope_limit": "motor_model", "quantize_angle": "motor_model"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"omega.deploy.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'omega.deploy' has no attribute {name!r}")
+
 
 __all__ = [
     "Backend", "CheckpointPolicy", "DeploymentLoop", "JointTargetActions", "LoopConfig", "ObservationBuilder",
