@@ -3,12 +3,13 @@
     python -m experiments.ablation                   # small CPU default, ~10 minutes on 2 cores
     python -m experiments.ablation --preset paper    # the full study on one GPU
 
-Trains every (variant, seed) in ONE vmapped XLA program (chunked, checkpointed after every chunk;
+Trains every (variant, seed) in ONE vmapped XLA program on an accelerator (on the CPU one run after
+another, see --sweep), chunked and checkpointed after every chunk (
 starting again with the same --out resumes), then evaluates each policy on a grid of commanded
 speed × gait period, inside the training ranges and beyond them (out of distribution).
 
 Outputs in --out: train/ (checkpoints, metrics.jsonl), eval.csv, eval.json, heatmap_speed_error.png,
-heatmap_survival.png, gait.json, summary.md.
+heatmap_survived.png, summary.md.
 """
 
 from __future__ import annotations
