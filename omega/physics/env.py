@@ -27,7 +27,7 @@ from mujoco import mjx
 
 from omega.kin import ParallelLeg, PDGains, parallel_to_serial_torque, serial_fk, torque_map
 from omega.kin.geometry import DEFAULT_LEG
-from omega.kin.parallel import fk
+from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
 from omega.physics import robot as rb
 from omega.physics.config import EnvConfig, validate
@@ -270,11 +270,13 @@ class HopperEnv:
         rot = _quat_to_mat(quat)
         rpy = _quat_to_rpy(quat)
         qs, qds = self.serial_state(data.qpos, data.qvel)
-        _, _, pst = torque_map(qs, qds, prev_target, PDGains(params.kp, params.kd), params.leg)
+        foot_leg = serial_fk(qs)
+        # Motor angles only: no Jacobians, no PD (the observation needs neither).
+        q_par, in_ws, in_rng = solve_ik(foot_leg, params.leg)
+        leg_valid = jnp.all(in_ws & in_rng)
         cy, sy = jnp.cos(rpy[2]), jnp.sin(rpy[2])
         yaw_rot = jnp.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → yaw frame
         lin_yaw = yaw_rot @ lin_w
-        foot_leg = serial_fk(qs)
         foot_w = pos + rot @ foot_leg
         ground_foot = self.terrain_height(foot_w[None, :2])[0]
         clearance = foot_w[2] - rb.FOOT_RADIUS_M - ground_foot
@@ -285,7 +287,7 @@ class HopperEnv:
         n = cfg.noise
         kq, kr, kw = jax.random.split(key, 3)
         s = params.noise_scale
-        q_meas = pst.q + s * n.motor_pos_rad * jax.random.normal(kq, (3,))
+        q_meas = q_par + s * n.motor_pos_rad * jax.random.normal(kq, (3,))
         rpy_meas = rpy + s * n.rpy_rad * jax.random.normal(kr, (3,))
         ang_meas = ang_b + s * n.ang_vel_rad_s * jax.random.normal(kw, (3,))
         obs_t = jnp.concatenate(
@@ -293,7 +295,7 @@ class HopperEnv:
              params.period[None], prev_target]
         )
         priv = jnp.concatenate(
-            [lin_yaw, base_height[None], contact[None], foot_leg, pst.q, tau_p, push_vel,
+            [lin_yaw, base_height[None], contact[None], foot_leg, q_par, tau_p, push_vel,
              jnp.stack([params.mass_scale, params.friction_value, params.latency.astype(jnp.float32)]),
              params.motor_strength, params.kp / cfg.kp]
         )
@@ -301,8 +303,8 @@ class HopperEnv:
         extras = {
             "base_pos": pos, "base_rpy": rpy, "base_lin_vel": lin_yaw, "base_lin_vel_world": lin_w,
             "base_ang_vel": ang_b, "base_height": base_height, "foot_clearance": clearance,
-            "contact": contact, "phase": phase, "q_serial": qs, "q_parallel": pst.q,
-            "tau_parallel": tau_p, "leg_valid": pst.valid.astype(jnp.float32),
+            "contact": contact, "phase": phase, "q_serial": qs, "q_parallel": q_par,
+            "tau_parallel": tau_p, "leg_valid": leg_valid.astype(jnp.float32),
         }
         return obs_t, priv, target, extras
 
