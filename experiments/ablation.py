@@ -32,7 +32,7 @@ from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from experiments.common import (  # noqa: E402
-    add_common_args, eval_env, init_sweep, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    add_common_args, eval_env, init_sweep, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, write_json,
 )
 
@@ -112,6 +112,17 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
     return files
 
 
+TIMING_FILE = "timing.jsonl"
+
+
+def _append_timing(out: Path, row: dict) -> None:
+    """One line per call of this command: the study's wall time is the sum over calls."""
+    import json
+
+    with open(out / TIMING_FILE, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, "runs/ablation")
@@ -119,6 +130,7 @@ def main(argv=None):
     p.add_argument("--sweep", choices=("auto", "vmap", "sequential"), default="auto",
                    help="vmap: all runs in one XLA program; sequential: one run at a time (auto: vmap on GPU, sequential on CPU)")
     p.add_argument("--eval-only", action="store_true", help="skip training; evaluate the latest checkpoint")
+    p.add_argument("--train-only", action="store_true", help="train (or resume) and stop before the evaluation")
     a = p.parse_args(argv)
     enable_compilation_cache()
     preset = resolve(a)
@@ -139,7 +151,8 @@ def main(argv=None):
     chunk, mode = make_sweep_chunk(trainer, a.sweep)
     print(f"[ablation] sweep mode: {mode}", flush=True)
     if not a.eval_only:
-        state, _ = run_training(chunk, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True))
+        state, _ = run_training(chunk, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
+                                time_budget_s=time_budget_s(a))
     else:
         from omega.agents import checkpoint as ckpt
 
@@ -149,11 +162,22 @@ def main(argv=None):
             raise SystemExit(f"--eval-only: no checkpoint in {out / 'train'}")
         state = got[1]
     t_train = time.perf_counter() - t_start
+    _append_timing(out, {"train_seconds": t_train, "eval": not a.train_only, "device": jax.devices()[0].device_kind,
+                         "iterations_after": int(np.max(np.asarray(state.iteration)))})
+    if a.train_only:
+        print(f"[ablation] --train-only: stopping after {t_train:.0f} s; checkpoints in {out / 'train'}")
+        return
+    iterations = int(np.max(np.asarray(state.iteration)))
+    env_steps = iterations * tcfg.num_envs * tcfg.num_steps
     speeds = CPU_GRID_SPEEDS if a.preset == "cpu" else GRID_SPEEDS
     periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
     print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
     res = evaluate_sweep(trainer, state, preset, speeds, periods)
     t_total = time.perf_counter() - t_start
+    import json
+
+    calls = [json.loads(x) for x in (out / TIMING_FILE).read_text().splitlines() if x.strip()]
+    t_study = sum(c["train_seconds"] for c in calls) + (t_total - t_train)  # every call's training + this evaluation
 
     # ---- tables
     rows = []
@@ -184,12 +208,16 @@ def main(argv=None):
                       "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "survived")}}
     ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
     write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
-                                   "train_seconds": t_train, "total_seconds": t_total, "preset": preset,
+                                   "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
+                                   "calls": len(calls), "preset": preset,
+                                   "iterations_trained": iterations, "env_steps_per_run": env_steps,
                                    "device": jax.devices()[0].device_kind})
     figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)
     lines = [f"# Ablation ({a.preset} preset)", "",
-             f"{len(runs)} runs, {preset['num_envs']} envs each, {preset['num_chunks'] * preset['iterations_per_chunk']} PPO iterations; "
-             f"device {jax.devices()[0].device_kind}; wall time {t_total / 60:.1f} min (training {t_train / 60:.1f} min, compile included).", "",
+             f"{len(runs)} runs, {preset['num_envs']} envs each, {iterations} PPO iterations ({env_steps / 1e6:.1f} M env steps per run; "
+             f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
+             f"device {jax.devices()[0].device_kind}; wall time {t_study / 60:.1f} min over {len(calls)} call(s) of this command "
+             f"(this call {t_total / 60:.1f} min, its training {t_train / 60:.1f} min; compile included).", "",
              "| variant | ID speed error [m/s] | ID survival | OOD speed error | OOD survival | hop period (ID) [s] | cycles with flight (ID) |",
              "|---|---|---|---|---|---|---|"]
     for v in variants:

@@ -36,6 +36,9 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--envs", type=int, default=None, help="environments per training run (preset default)")
     p.add_argument("--chunks", type=int, default=None, help="training chunks (budget = chunks x iterations per chunk)")
     p.add_argument("--iterations-per-chunk", type=int, default=None, help="PPO iterations per chunk (one XLA program)")
+    p.add_argument("--train-minutes", type=float, default=None,
+                   help="wall-clock budget of this call's training [min], compile included: stops after the chunk "
+                        "that would overrun it (checkpointed; the same --out resumes). Default: no budget")
 
 
 def resolve(args) -> dict:
@@ -44,6 +47,14 @@ def resolve(args) -> dict:
         if getattr(args, a, None) is not None:
             cfg[k] = getattr(args, a)
     return cfg
+
+
+def time_budget_s(args) -> float | None:
+    """--train-minutes in seconds (None: no budget)."""
+    m = getattr(args, "train_minutes", None)
+    if m is not None and m <= 0:
+        raise SystemExit(f"--train-minutes must be > 0, got {m}")
+    return None if m is None else 60.0 * m
 
 
 def training_env(preset: dict, planar: bool = False) -> HopperEnv:

@@ -53,7 +53,7 @@ from omega.kin import DEFAULT_TEMPLATE, fk, ik_jacobian, serial_ik, serial_jacob
 from omega.physics import robot as rb  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, write_json  # noqa: E402
+from experiments.common import PRESETS, time_budget_s, write_json  # noqa: E402
 
 # The experiment (chosen; the paper's 2D flat-ground robot test ran T = 0.38 s, 0.2 m/s).
 COMMAND_M_S = (0.2, 0.0)  # along world x: the planar base moves in the x–z plane
@@ -139,9 +139,11 @@ def joint_target_actions(env: JointTargetEnv) -> JointTargetActions:
     return JointTargetActions(np.asarray(env.serial_nominal), np.asarray(env.serial_scale))
 
 
-def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None = None) -> Path:
+def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None = None,
+                       time_budget_s: float | None = None) -> Path:
     """Train one joint-target policy (proposed variant, seed 0) with the preset's budget (and
-    ``overrides`` of num_envs / num_chunks / iterations_per_chunk); resumes from OUT/joint_target."""
+    ``overrides`` of num_envs / num_chunks / iterations_per_chunk), within ``time_budget_s``
+    seconds if given; resumes from OUT/joint_target."""
     from omega.agents.runner import run_training
     from omega.agents.train import make_trainer
     from omega.agents.variants import variant_array
@@ -156,7 +158,8 @@ def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None =
     run_dir = out_dir / "joint_target" / "train"
     print(f"[transfer] training the joint-target policy ({preset_name} preset: {preset['num_envs']} envs, "
           f"{preset['num_chunks']} x {preset['iterations_per_chunk']} iterations) into {run_dir}", flush=True)
-    run_training(jax.jit(trainer.train_chunk), state, preset["num_chunks"], str(run_dir), print_fn=lambda s: print(s, flush=True))
+    run_training(jax.jit(trainer.train_chunk), state, preset["num_chunks"], str(run_dir), print_fn=lambda s: print(s, flush=True),
+                 time_budget_s=time_budget_s)
     return run_dir
 
 
@@ -497,7 +500,8 @@ def _pm(r, k, f):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="folder of a trained torque-mapping policy (ablation output, uses proposed seed 0)")
+    p.add_argument("--policy", default=None, help="folder of a trained torque-mapping policy (ablation output, uses proposed seed 0); "
+                                                  "required unless --train-only")
     p.add_argument("--out", default="runs/transfer", help="output folder")
     p.add_argument("--seconds", type=float, default=SECONDS, help="episode length [s]")
     p.add_argument("--command", type=float, default=COMMAND_M_S[0], help="commanded forward speed [m/s]")
@@ -509,11 +513,21 @@ def main(argv=None):
     p.add_argument("--envs", type=int, default=None, help="--train-joint-target: environments (preset default)")
     p.add_argument("--chunks", type=int, default=None, help="--train-joint-target: chunks (preset default)")
     p.add_argument("--iterations-per-chunk", type=int, default=None, help="--train-joint-target: PPO iterations per chunk")
+    p.add_argument("--train-minutes", type=float, default=None, help="--train-joint-target: wall-clock budget [min] (resumable)")
+    p.add_argument("--train-only", action="store_true", help="--train-joint-target: stop after training")
     p.add_argument("--skip-parallel-check", action="store_true", help="row 3: only the documented measurements, no MJX check")
     a = p.parse_args(argv)
     enable_compilation_cache()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    budget = time_budget_s(a)
+    if a.train_only:
+        if not a.train_joint_target:
+            raise SystemExit("--train-only needs --train-joint-target")
+        train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk), budget)
+        return
+    if a.policy is None:
+        raise SystemExit("--policy DIR is required (a trained torque-mapping policy, e.g. an ablation output folder)")
     command, period, n = (a.command, 0.0), a.period, a.trials
     t_start = time.perf_counter()
     result = {"command_m_s": command, "period_s": period, "seconds": a.seconds, "trials": n, "device": jax.devices()[0].device_kind,
@@ -554,7 +568,8 @@ def main(argv=None):
     # ---- row 2: joint-target mapping
     jt_dir = Path(a.joint_target_policy) if a.joint_target_policy else None
     if jt_dir is None and a.train_joint_target:
-        jt_dir = train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk))
+        jt_dir = train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk),
+                                    budget)
     if jt_dir is None and (out / "joint_target" / "train").is_dir():
         jt_dir = out / "joint_target" / "train"
     sim_jt = real_jt = sims_jt = None

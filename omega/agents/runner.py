@@ -127,7 +127,8 @@ def _truncate_metrics(path: str, keep_below_chunk: int) -> None:
 
 def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], init_state: Any,
                  num_chunks: int, out_dir: str, *, max_to_keep: Optional[int] = 3,
-                 tensorboard: bool = True, print_fn: Callable[[str], None] = print) -> Tuple[Any, Dict]:
+                 tensorboard: bool = True, print_fn: Callable[[str], None] = print,
+                 time_budget_s: Optional[float] = None) -> Tuple[Any, Dict]:
     """Train ``num_chunks`` chunks with checkpointing and resumption.
 
     Args:
@@ -139,6 +140,9 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
       max_to_keep: checkpoints kept (None: all).
       tensorboard: write TensorBoard scalars if tensorboardX is importable.
       print_fn: where the one-line-per-chunk progress goes.
+      time_budget_s: wall-clock budget of this call [s], compile included. After each chunk the
+        loop stops early (checkpoint saved, a line printed) if one more chunk as long as the
+        fastest so far would overrun it; a later call with the same ``out_dir`` resumes. None: no budget.
 
     Returns:
       (final state, host metrics of the last chunk run; {} if nothing was left to run).
@@ -159,6 +163,8 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
     _truncate_metrics(metrics_path, start)
     writer = _tensorboard_writer(out_dir, tensorboard)
     last: Dict[str, Any] = {}
+    t_call = time.perf_counter()
+    fastest = float("inf")  # the fastest chunk so far: the first one includes the compile
     try:
         for chunk in range(start, num_chunks):
             t0 = time.perf_counter()
@@ -202,6 +208,12 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
                                  {"chunk": chunk + 1, "iteration": int(np.max(metrics["iteration"])),
                                   "runs": int(metrics["iteration"].shape[0]) if batched else None})
             state, last = new_state, metrics
+            spent = time.perf_counter() - t_call
+            fastest = min(fastest, elapsed)
+            if time_budget_s is not None and chunk + 1 < num_chunks and spent + fastest > time_budget_s:
+                print_fn(f"time budget {time_budget_s:.0f} s reached after chunk {chunk + 1}/{num_chunks} "
+                         f"({spent:.0f} s spent); stopping, the same out_dir resumes")
+                break
     finally:
         if writer is not None:
             writer.close()
