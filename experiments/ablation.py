@@ -113,6 +113,17 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
 
 
 TIMING_FILE = "timing.jsonl"
+POLICIES_FILE = "policies.npz"
+
+
+def save_policies(path: Path, state) -> None:
+    """The evaluated policies alone (params, observation statistics, variant, iteration of every
+    run, keyed by pytree path): a few MB, where a training checkpoint also holds every env's state."""
+    flat = {}
+    for name in ("params", "obs_stats", "variant", "iteration"):
+        for kp, x in jax.tree_util.tree_flatten_with_path(getattr(state, name))[0]:
+            flat[name + jax.tree_util.keystr(kp)] = np.asarray(x)
+    np.savez_compressed(path, **flat)
 
 
 def _append_timing(out: Path, row: dict) -> None:
@@ -173,6 +184,7 @@ def main(argv=None):
     periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
     print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
     res = evaluate_sweep(trainer, state, preset, speeds, periods)
+    save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
     import json
 

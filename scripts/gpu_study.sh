@@ -8,7 +8,7 @@
 set -u
 T0=$(date +%s)
 PHASE=$1; DEADLINE=${2:-570}
-export PYTHONUNBUFFERED=1 OMEGA_JAX_CACHE=$PWD/.cache/jax MUJOCO_GL=egl
+export PYTHONUNBUFFERED=1 OMEGA_JAX_CACHE=$PWD/.cache/jax
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" runs
 left() { echo $(( DEADLINE - ($(date +%s) - T0) )); }
 log() { echo "[gpu_study $(( $(date +%s) - T0 )) s] $*"; }
@@ -53,6 +53,7 @@ if [ "$PHASE" = b ]; then
   cp runs/ablation_paper/*.png runs/ablation_paper/summary.md "$OUT/" 2>/dev/null
 fi
 log "packing"
-pack runs_$PHASE runs/ablation_paper runs/transfer
+if [ "$PHASE" = a ]; then pack runs_$PHASE runs/ablation_paper runs/transfer; else
+  pack results_$PHASE --exclude=checkpoints --exclude=tensorboard runs/ablation_paper runs/transfer; fi
 pack cache_$PHASE .cache/jax
 log "done"

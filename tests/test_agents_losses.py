@@ -238,3 +238,28 @@ def test_estimator_fits_synthetic_velocity(setup):
     assert float(after["velocity"]) < 0.05 * baseline, (before, after)
     assert float(after["contact"]) < 0.35  # chance level is log 2 = 0.69
     assert float(after["reconstruction"]) < 0.5 * float(before["reconstruction"])
+
+
+@pytest.mark.parametrize("name,heads", [("estimation_only", ("latent_mean", "latent_logvar")),
+                                        ("latent_only", ("velocity", "contact"))])
+def test_drifted_disabled_head_stays_harmless(setup, name, heads):
+    """A head the variant disables is never trained while the trunk under it changes, so its
+    output can grow without bound (on the GPU the estimation-only KL reached 1e7). Blown up to
+    overflow (exp(logvar) = inf), it must change neither the loss nor the gradient of anything:
+    both equal those with the untouched head, and stay finite."""
+    params, batch, fns = setup
+    v, key = jnp.asarray(VARIANTS[name]), jax.random.PRNGKey(4)
+    enc = dict(params["encoder"]["params"])
+    for h in heads:
+        enc[h] = jax.tree_util.tree_map(lambda x: x * 1e30 + 1e30, enc[h])
+    blown = {**params, "encoder": {**params["encoder"], "params": enc}}
+    r_ok, r_bad = fns[False](params, batch, v, key), fns[False](blown, batch, v, key)
+    np.testing.assert_allclose(r_bad["ppo_loss"], r_ok["ppo_loss"], rtol=1e-6)
+    for k in r_ok["est_aux"]:
+        np.testing.assert_allclose(r_bad["est_aux"][k], r_ok["est_aux"][k], rtol=1e-6, err_msg=k)
+    g_ok, g_bad = r_ok["total_grad"], r_bad["total_grad"]
+    assert all(bool(np.all(np.isfinite(x))) for x in jax.tree_util.tree_leaves(g_bad))
+    for part in ("actor", "critic", "decoder"):
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g_ok[part], g_bad[part])
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                           g_ok["encoder"]["params"]["trunk"], g_bad["encoder"]["params"]["trunk"])

@@ -79,20 +79,30 @@ def estimator_loss(nets: Networks, params: Params, history: jax.Array, next_stat
          + use_latent * (reconstruction_coef * MSE_recon + β * KL)
     """
     enc = nets.encoder.apply(params["encoder"], history)
-    vel_mse = masked_mean(jnp.mean((enc.velocity - target[..., :3]) ** 2, axis=-1), weights)
-    contact_bce = masked_mean(optax.sigmoid_binary_cross_entropy(enc.contact_logit, target[..., 3]),
+    use_latent, use_estimate = variant[0], variant[1]
+    # A disabled head is never trained while the shared trunk under it keeps changing, so its
+    # output drifts without bound (seen on the GPU: KL ~1e7 in estimation-only runs). Its terms
+    # are therefore computed on neutral values (``where``, whose gradient to the head is exactly
+    # 0) rather than multiplied by 0, which turns an overflow into NaN.
+    on_l, on_e = use_latent > 0, use_estimate > 0
+    velocity = jnp.where(on_e, enc.velocity, target[..., :3])
+    contact_logit = jnp.where(on_e, enc.contact_logit, 0.0)
+    latent_mean = jnp.where(on_l, enc.latent_mean, 0.0)
+    latent_logvar = jnp.where(on_l, enc.latent_logvar, 0.0)
+    vel_mse = masked_mean(jnp.mean((velocity - target[..., :3]) ** 2, axis=-1), weights)
+    contact_bce = masked_mean(optax.sigmoid_binary_cross_entropy(contact_logit, target[..., 3]),
                               weights)
-    std = jnp.exp(0.5 * enc.latent_logvar)
-    z = enc.latent_mean + std * jax.random.normal(key, enc.latent_mean.shape)
+    std = jnp.exp(0.5 * latent_logvar)
+    z = latent_mean + std * jax.random.normal(key, latent_mean.shape)
     recon = nets.decoder.apply(params["decoder"], z)
     recon_mse = masked_mean(jnp.mean((recon - next_state) ** 2, axis=-1), weights)
-    kl = masked_mean(-0.5 * jnp.sum(1.0 + enc.latent_logvar - enc.latent_mean**2
-                                    - jnp.exp(enc.latent_logvar), axis=-1), weights)
-    use_latent, use_estimate = variant[0], variant[1]
-    loss = (use_estimate * (cfg.velocity_coef * vel_mse + cfg.contact_coef * contact_bce)
-            + use_latent * (cfg.reconstruction_coef * recon_mse + cfg.beta * kl))
-    return loss, {"velocity": vel_mse, "contact": contact_bce,
-                  "reconstruction": recon_mse, "kl_latent": kl}
+    kl = masked_mean(-0.5 * jnp.sum(1.0 + latent_logvar - latent_mean**2
+                                    - jnp.exp(latent_logvar), axis=-1), weights)
+    est_term = jnp.where(on_e, use_estimate * (cfg.velocity_coef * vel_mse + cfg.contact_coef * contact_bce), 0.0)
+    lat_term = jnp.where(on_l, use_latent * (cfg.reconstruction_coef * recon_mse + cfg.beta * kl), 0.0)
+    # reported terms: 0 for a head the variant disables
+    return est_term + lat_term, {"velocity": jnp.where(on_e, vel_mse, 0.0), "contact": jnp.where(on_e, contact_bce, 0.0),
+                                 "reconstruction": jnp.where(on_l, recon_mse, 0.0), "kl_latent": kl}
 
 
 def total_loss(params: Params, nets: Networks, batch: Batch, variant: jax.Array,

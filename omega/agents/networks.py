@@ -160,13 +160,17 @@ def actor_input(latent_mean: jax.Array, velocity: jax.Array, obs: jax.Array,
                 variant: jax.Array, stop_encoder_grad: bool) -> jax.Array:
     """Concatenate [use_latent * μ_t, use_estimate * v̂_t, o_t] (..., latent+3+obs).
 
-    A disabled slice is multiplied by 0, so it carries neither information nor gradient.
+    A disabled slice is replaced by 0 (``where``, not a product: a disabled head is never trained,
+    its output can drift without bound and 0 · inf would be NaN), so it carries neither
+    information nor gradient.
     With ``stop_encoder_grad`` the encoder outputs are wrapped in stop_gradient.
     """
     if stop_encoder_grad:
         latent_mean = jax.lax.stop_gradient(latent_mean)
         velocity = jax.lax.stop_gradient(velocity)
-    return jnp.concatenate([latent_mean * variant[0], velocity * variant[1], obs], axis=-1)
+    latent_mean = jnp.where(variant[0] > 0, latent_mean * variant[0], 0.0)
+    velocity = jnp.where(variant[1] > 0, velocity * variant[1], 0.0)
+    return jnp.concatenate([latent_mean, velocity, obs], axis=-1)
 
 
 def policy_forward(nets: Networks, params: Dict[str, dict], history: jax.Array, obs: jax.Array,
