@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 from omega.agents.runner import run_training  # noqa: E402
 from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
+from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from experiments.common import (  # noqa: E402
     add_common_args, eval_env, init_sweep, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
@@ -113,17 +114,6 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
 
 
 TIMING_FILE = "timing.jsonl"
-POLICIES_FILE = "policies.npz"
-
-
-def save_policies(path: Path, state) -> None:
-    """The evaluated policies alone (params, observation statistics, variant, iteration of every
-    run, keyed by pytree path): a few MB, where a training checkpoint also holds every env's state."""
-    flat = {}
-    for name in ("params", "obs_stats", "variant", "iteration"):
-        for kp, x in jax.tree_util.tree_flatten_with_path(getattr(state, name))[0]:
-            flat[name + jax.tree_util.keystr(kp)] = np.asarray(x)
-    np.savez_compressed(path, **flat)
 
 
 def _append_timing(out: Path, row: dict) -> None:

@@ -23,12 +23,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from omega.agents import checkpoint as ckpt  # noqa: E402
-from omega.agents.train import make_trainer  # noqa: E402
-from omega.evaluation import make_evaluator, make_policy  # noqa: E402
+from omega.evaluation import make_evaluator  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, init_sweep, run_slice, train_config, training_env, write_json  # noqa: E402
+from experiments.common import PRESETS, write_json  # noqa: E402
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
 PAPER_COMMAND_M_S = (0.2, 0.0)
@@ -65,35 +63,28 @@ def recovery_time(t, speed_err, sched_err, period, push_t, alive=None):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default="runs/ablation", help="an ablation output folder (uses its proposed seed-0 run)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with")
-    p.add_argument("--envs", type=int, default=None, help="envs per run the policy was trained with (if not the preset's)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per variant of that ablation run (if not the preset's)")
+    p.add_argument("--policy", default="runs/ablation",
+                   help="an ablation output folder (checkpoints or policies.npz; uses its proposed run) or a policies file")
+    p.add_argument("--seed", type=int, default=0, help="which seed of the proposed variant")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with (network config)")
     p.add_argument("--out", default="runs/perturbation", help="output folder")
     p.add_argument("--seconds", type=float, default=10.0, help="episode length [s]")
     a = p.parse_args(argv)
     enable_compilation_cache()
-    preset = dict(PRESETS[a.preset])
-    if a.envs:
-        preset["num_envs"] = a.envs
-    if a.seeds:
-        preset["seeds"] = a.seeds
-    from experiments.common import run_list
-    from omega.agents.variants import VARIANTS
+    from omega.api import load_policy
 
-    runs = run_list(list(VARIANTS), preset["seeds"])
-    trainer = make_trainer(train_config(preset), training_env(preset))
-    target = init_sweep(trainer, runs)
-    path = Path(a.policy) / "train"
-    state, meta = ckpt.load_checkpoint(str(path), target)  # clear error if missing or mismatched
-    run = run_slice(state, runs.index(("proposed", 0)))
+    try:
+        _, info = load_policy(a.policy, run=("proposed", a.seed), preset=a.preset)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"[perturbation] {e}")
+    meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"]}
     env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))
-    policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
+    policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
     evaluate = jax.jit(make_evaluator(env, policy, steps, record=True))
     # The push is along world x; start with yaw 0 so that "forward" is world x.
-    res = evaluate(run.params, run.obs_stats, run.variant, jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), jax.random.PRNGKey(0))
+    res = evaluate(info["params"], info["obs_stats"], info["variant"], jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), jax.random.PRNGKey(0))
     tr = {k: np.asarray(v) for k, v in res["trace"].items()}
     t = tr["t"]
     speed_err = np.abs(tr["base_lin_vel"][:, 0] - PAPER_COMMAND_M_S[0])

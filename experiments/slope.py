@@ -132,25 +132,17 @@ def slip_rollouts(env: HopperEnv, keys, steps: int, cfg: SlipConfig = SlipConfig
     return jax.jit(jax.vmap(episode))(keys)
 
 
-def load_proposed(policy_dir: str, preset_name: str, envs, seeds, seed: int):
-    """The proposed run of an ablation output folder: (params, obs_stats, variant, policy fn)."""
-    from omega.agents import checkpoint as ckpt
-    from omega.agents.train import make_trainer
-    from omega.agents.variants import VARIANTS
-    from omega.evaluation import make_policy
-    from experiments.common import init_sweep, run_list, run_slice, train_config, training_env
+def load_proposed(policy_dir: str, preset_name: str, seed: int):
+    """The proposed run of an ablation output folder (checkpoints or policies.npz) or policies file:
+    (run with params / obs_stats / variant, policy fn, meta)."""
+    from types import SimpleNamespace
 
-    preset = dict(PRESETS[preset_name])
-    if envs:
-        preset["num_envs"] = envs
-    if seeds:
-        preset["seeds"] = seeds
-    runs = run_list(list(VARIANTS), preset["seeds"])
-    trainer = make_trainer(train_config(preset), training_env(preset))
-    state, meta = ckpt.load_checkpoint(str(Path(policy_dir) / "train"), init_sweep(trainer, runs))
-    run = run_slice(state, runs.index(("proposed", seed)))
-    policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
-    return run, policy, meta
+    from omega.api import load_policy
+
+    _, info = load_policy(policy_dir, run=("proposed", seed), preset=preset_name)
+    run = SimpleNamespace(params=info["params"], obs_stats=info["obs_stats"], variant=info["variant"])
+    meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"]}
+    return run, info["policy"], meta
 
 
 def rl_rollouts(env: HopperEnv, keys, steps: int, run, policy):
@@ -222,10 +214,8 @@ def fmt(ms, digits):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/slope", help="output folder")
-    p.add_argument("--policy", default=None, help="ablation output folder with train/checkpoints (RL row); none: 'not run'")
+    p.add_argument("--policy", default=None, help="ablation output folder (checkpoints or policies.npz) or a policies file (RL row); none: 'not run'")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with")
-    p.add_argument("--envs", type=int, default=None, help="envs per run the policy was trained with (if not the preset's)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per variant of that ablation run (if not the preset's)")
     p.add_argument("--policy-seed", type=int, default=0, help="which seed of the proposed variant")
     p.add_argument("--trials", type=int, default=5, help="trials per controller and terrain (paper: 5)")
     p.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
@@ -238,7 +228,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     keys = jax.random.split(jax.random.PRNGKey(a.seed), a.trials)  # the same trials for both controllers
-    policy = load_proposed(a.policy, a.preset, a.envs, a.seeds, a.policy_seed) if a.policy else None
+    policy = load_proposed(a.policy, a.preset, a.policy_seed) if a.policy else None
     terrains = ["slope"] + ([] if a.no_flat else ["flat"])
     results, curves, traces = {}, {}, {}
     for terrain in terrains:

@@ -158,8 +158,11 @@ def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None =
     run_dir = out_dir / "joint_target" / "train"
     print(f"[transfer] training the joint-target policy ({preset_name} preset: {preset['num_envs']} envs, "
           f"{preset['num_chunks']} x {preset['iterations_per_chunk']} iterations) into {run_dir}", flush=True)
-    run_training(jax.jit(trainer.train_chunk), state, preset["num_chunks"], str(run_dir), print_fn=lambda s: print(s, flush=True),
-                 time_budget_s=time_budget_s)
+    state, _ = run_training(jax.jit(trainer.train_chunk), state, preset["num_chunks"], str(run_dir),
+                            print_fn=lambda s: print(s, flush=True), time_budget_s=time_budget_s)
+    from omega.api import POLICIES_FILE, save_policies
+
+    save_policies(run_dir / POLICIES_FILE, state)
     return run_dir
 
 

@@ -84,7 +84,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,
                              q_serial=s.info["q_serial"], q_parallel=s.info["q_parallel"], tau_parallel=s.info["tau_parallel"],
                              contact=contact, phase=s.info["phase"], clearance=s.info["foot_clearance"],
-                             base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a)
+                             base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos)
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))

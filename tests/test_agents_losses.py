@@ -36,7 +36,8 @@ def random_batch(seed, n=64):
         action=nrm(n, A), log_prob=-3.0 + 0.3 * nrm(n), mean=0.3 * nrm(n, A),
         log_std=jnp.full((n, A), -0.4), value=nrm(n), next_value=nrm(n), reward=nrm(n),
         done=jnp.zeros(n), truncation=jnp.zeros(n), valid=jnp.ones(n),
-        raw_state=jnp.zeros((n, OBS)), raw_privileged_state=jnp.zeros((n, OBS + PRIV)))
+        raw_state=jnp.zeros((n, OBS)), raw_privileged_state=jnp.zeros((n, OBS + PRIV)),
+        latent_mean=nrm(n, LATENT), velocity_estimate=nrm(n, 3))
     return Batch(transition=tr, advantage=nrm(n), ret=nrm(n))
 
 
@@ -145,9 +146,8 @@ def test_ppo_terms_match_numpy(setup):
     tr = batch.transition
 
     @jax.jit
-    def forward(params, tr):
-        enc = NETS.encoder.apply(params["encoder"], tr.history)
-        x = actor_input(enc.latent_mean, enc.velocity, tr.state, v, True)
+    def forward(params, tr):  # the actor on the encoder outputs stored by the rollout
+        x = actor_input(tr.latent_mean, tr.velocity_estimate, tr.state, v, True)
         mean, log_std = NETS.actor.apply(params["actor"], x)
         return mean, log_std, NETS.critic.apply(params["critic"], tr.privileged_state)
 
@@ -263,3 +263,28 @@ def test_drifted_disabled_head_stays_harmless(setup, name, heads):
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g_ok[part], g_bad[part])
     jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
                            g_ok["encoder"]["params"]["trunk"], g_bad["encoder"]["params"]["trunk"])
+
+
+def test_encoder_steps_do_not_move_the_old_policy(setup):
+    """PPO's ratio and KL compare the actor with itself on the inputs it acted on. A batch
+    recorded at ``params`` (stored μ_t, v̂_t, mean, log std from those params) has KL exactly 0
+    and ratio 1 at ``params``, and stays so after the encoder alone changes (an estimator step),
+    unless the actor's gradient reaches the encoder (then the encoder is part of the policy and
+    its change must show)."""
+    params, batch, _ = setup
+    v = jnp.asarray(VARIANTS["proposed"])
+    tr = batch.transition
+
+    @jax.jit
+    def record(params, tr):
+        enc = NETS.encoder.apply(params["encoder"], tr.history)
+        mean, log_std = NETS.actor.apply(params["actor"], actor_input(enc.latent_mean, enc.velocity, tr.state, v, True))
+        return tr.replace(latent_mean=enc.latent_mean, velocity_estimate=enc.velocity, mean=mean,
+                          log_std=log_std, action=mean, log_prob=jnp.sum(-log_std - 0.5 * jnp.log(2 * jnp.pi), -1))
+
+    rec = batch.replace(transition=record(params, tr))
+    moved = {**params, "encoder": jax.tree_util.tree_map(lambda x: x * 1.3 + 0.05, params["encoder"])}
+    kl = jax.jit(lambda p, flag: ppo_loss(NETS, p, rec, v, PPO, flag)[1]["kl"], static_argnums=1)
+    assert float(kl(params, False)) < 1e-7
+    assert float(kl(moved, False)) < 1e-7          # the estimator's step is invisible to PPO
+    assert float(kl(moved, True)) > 1e-5           # ... unless the encoder is part of the policy

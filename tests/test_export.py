@@ -198,3 +198,35 @@ print('ok')
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr
+
+
+# ------------------------------------------------------------------ the GPU-trained policy file
+def test_gpu_trained_policy_outlives_the_nominal_hold():
+    """docs/policies/ablation_gpu_proposed_seed0.npz (proposed, 850 PPO iterations on an H100,
+    2026-12-14) loads through omega.api.load_policy and, in the training simulation on flat
+    ground, stays up for 6 s in both episodes, where holding the nominal pose (raw action 0)
+    tips over within 6 s. Guards the policy file format and the env the policy was trained in."""
+    from pathlib import Path
+
+    import jax
+    import jax.numpy as jnp
+
+    from omega.api import load_policy
+    from omega.evaluation import make_evaluator
+    from omega.physics.config import EnvConfig, PushConfig
+    from omega.physics.env import HopperEnv
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
+    _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
+    assert info["iteration"] == 850
+    env = HopperEnv(EnvConfig(episode_length_s=7.0, push=PushConfig(random_interval_s=0.0)))
+    hold = lambda params, stats, variant, obs: (jnp.zeros(3), jnp.zeros(3), jnp.zeros(()))  # noqa: E731
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    cmd, per = jnp.tile(jnp.array([0.2, 0.0]), (2, 1)), jnp.full((2,), 0.4)
+    out = {}
+    for name, pol in (("policy", info["policy"]), ("hold", hold)):
+        ev = make_evaluator(env, pol, 300)
+        f = jax.jit(jax.vmap(ev, in_axes=(None, None, None, 0, 0, 0)))
+        out[name] = np.asarray(f(info["params"], info["obs_stats"], info["variant"], cmd, per, keys)["survival_time_s"])
+    assert np.all(out["policy"] >= 6.0 - 1e-6), out
+    assert np.all(out["hold"] < 6.0), out

@@ -37,12 +37,21 @@ def ppo_loss(nets: Networks, params: Params, batch: Batch, variant: jax.Array,
 
     Returns (loss, aux) with aux keys 'policy', 'value', 'entropy', 'kl' (analytic
     KL(π_old || π_new), mean over valid samples), 'clip_fraction'.
+
+    Unless ``actor_grad_to_encoder``, the actor is evaluated on the encoder outputs it saw when
+    acting (stored in the rollout), not on the encoder being trained in the same update: the
+    estimator's own steps would otherwise move π_new away from π_old behind PPO's back (seen on
+    the GPU: KL ≈ 0.015 whatever the actor's learning rate, which the adaptive schedule then
+    drove to its floor), and the ratio and KL would not measure the actor's change alone.
     """
     tr = batch.transition
     w = tr.valid
-    enc = nets.encoder.apply(params["encoder"], tr.history)
-    x = actor_input(enc.latent_mean, enc.velocity, tr.state, variant,
-                    stop_encoder_grad=not actor_grad_to_encoder)
+    if actor_grad_to_encoder:
+        enc = nets.encoder.apply(params["encoder"], tr.history)
+        latent, velocity = enc.latent_mean, enc.velocity
+    else:
+        latent, velocity = tr.latent_mean, tr.velocity_estimate
+    x = actor_input(latent, velocity, tr.state, variant, stop_encoder_grad=not actor_grad_to_encoder)
     mean, log_std = nets.actor.apply(params["actor"], x)
     logp = distributions.log_prob(tr.action, mean, log_std)
     ratio = jnp.exp(logp - tr.log_prob)

@@ -57,7 +57,7 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
                       & _finite(obs["estimator_target"]))
             raw = {k: _sanitize(obs[k]) for k in ("state", "history", "privileged_state")}
             n = normalize_obs(obs_stats, raw, clip, norm_on)
-            mean, log_std, _ = policy_forward(nets, params, n["history"], n["state"], variant)
+            mean, log_std, enc = policy_forward(nets, params, n["history"], n["state"], variant)
             action = distributions.sample(step_key, mean, log_std)
             logp = distributions.log_prob(action, mean, log_std)
             value = nets.critic.apply(params["critic"], n["privileged_state"])
@@ -83,7 +83,8 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
                 action=action, log_prob=logp, mean=mean, log_std=log_std, value=value,
                 next_value=next_value, reward=reward, done=done,
                 truncation=nxt.info["truncation"], valid=valid,
-                raw_state=raw["state"], raw_privileged_state=raw["privileged_state"])
+                raw_state=raw["state"], raw_privileged_state=raw["privileged_state"],
+                latent_mean=enc.latent_mean, velocity_estimate=enc.velocity)
 
             ep_ret = tracker.ret + reward
             ep_len = tracker.length + 1

@@ -31,6 +31,8 @@ class Transition:
     valid: jax.Array             # () 1.0 unless the transition was non-finite
     raw_state: jax.Array         # (obs,) un-normalised o_t, for the running statistics
     raw_privileged_state: jax.Array  # (obs + priv,) un-normalised
+    latent_mean: jax.Array       # (latent,) μ_t the actor saw when acting (encoder at rollout time)
+    velocity_estimate: jax.Array  # (3,) v̂_t the actor saw when acting
 
 
 @struct.dataclass

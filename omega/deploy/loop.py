@@ -582,62 +582,17 @@ class CheckpointPolicy:
 
 
 def load_checkpoint_policy(run_dir, variant: str = "proposed", seed: int = 0, run_index: Optional[int] = None,
-                           train_config=None, step: Optional[int] = None, env=None) -> CheckpointPolicy:
-    """A :class:`CheckpointPolicy` from a training output folder.
+                           preset: str = "cpu") -> CheckpointPolicy:
+    """A :class:`CheckpointPolicy` (NumPy in, NumPy out, keeps the last estimates) from anything
+    :func:`omega.api.load_policy` reads: an experiment folder (``train/checkpoints`` or
+    ``policies.npz``), a run or checkpoint folder, or a policies file. Sweeps are resolved to the
+    ``seed``-th run of ``variant`` or to ``run_index``. Raises what ``load_policy`` raises
+    (FileNotFoundError; ``RunNotFoundError``, a KeyError and ValueError, for a missing run)."""
+    from omega.api import load_policy
 
-    ``run_dir``: an experiment folder holding ``train/`` (ablation layout), a run directory
-    holding ``checkpoints/`` or a checkpoint directory. Sweeps (a leading run axis) are resolved
-    to the ``seed``-th run of ``variant`` (runs in :func:`experiments.common.run_list` order),
-    or to ``run_index``. The network sizes come from ``train_config`` (default: TrainConfig());
-    observation/privileged sizes from ``env`` (default: HopperEnv's). Only parameters,
-    observation statistics and the variant are read, so the training batch size does not matter.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from omega.agents import checkpoint as ckpt
-    from omega.agents.config import TrainConfig
-    from omega.agents.networks import init_params, make_networks
-    from omega.agents.normalization import init_obs_stats
-    from omega.agents.variants import VARIANTS
-
-    cfg = train_config or TrainConfig()
-    path = Path(run_dir)
-    if (path / "train").is_dir():
-        path = path / "train"
-    raw, meta = ckpt.load_checkpoint(str(path), None, step)
-    variants = np.asarray(raw["variant"], np.float32)
-    batched = variants.ndim == 2
-    if batched:
-        if run_index is None:
-            want = VARIANTS[variant]
-            hits = [i for i in range(variants.shape[0]) if np.allclose(variants[i], want)]
-            if len(hits) <= seed:
-                raise ValueError(f"{path}: {len(hits)} run(s) of variant {variant!r}, seed {seed} requested "
-                                 f"(variants in the checkpoint: {variants.tolist()})")
-            run_index = hits[seed]
-        pick = lambda x: np.asarray(x)[run_index]  # noqa: E731
-    else:
-        run_index = 0
-        pick = np.asarray
-    obs_size = getattr(env, "observation_size", OBS_SIZE)
-    priv_size = getattr(env, "privileged_size", PRIVILEGED_SIZE)
-    hist = getattr(env, "history_len", 5)
-    nets = make_networks(cfg.network, obs_size, priv_size, hist, getattr(env, "action_size", ACTION_SIZE))
-    params = jax.tree.map(lambda x: jnp.asarray(pick(x)), raw["params"])
-    ref = jax.eval_shape(lambda k: init_params(nets, k), jax.random.PRNGKey(0))
-    got_s = jax.tree.map(lambda x: tuple(x.shape), params)
-    ref_s = jax.tree.map(lambda x: tuple(x.shape), ref)
-    if got_s != ref_s:
-        raise ValueError(f"{path}: parameters do not match the networks of the given train_config "
-                         f"(saved {got_s}, expected {ref_s})")
-    st = raw["obs_stats"]
-    stats = init_obs_stats(obs_size, priv_size)
-    stats = stats.replace(
-        mean={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["mean"].items()},
-        std={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["std"].items()},
-        summed_variance={k: jnp.asarray(pick(v), jnp.float32) for k, v in st["summed_variance"].items()},
-    )
-    info = dict(meta=meta, run_index=run_index, path=str(path), variant=pick(raw["variant"]).tolist(),
-                iteration=int(pick(raw["iteration"])))
-    return CheckpointPolicy(nets, params, stats, pick(raw["variant"]), cfg.normalize_observations, cfg.obs_clip, info)
+    _, info = load_policy(str(run_dir), run=(variant, seed) if run_index is None else run_index, preset=preset)
+    cfg = info["config"]
+    meta = dict(meta=info["meta"], run_index=info["run_index"], path=str(info["path"]),
+                variant=np.asarray(info["variant"]).tolist(), iteration=info["iteration"])
+    return CheckpointPolicy(info["networks"], info["params"], info["obs_stats"], info["variant"],
+                            cfg.normalize_observations, cfg.obs_clip, meta)
