@@ -12,8 +12,8 @@ Rows:
    ``info['tau_parallel']`` vs the torque the loop sends, sampled at the last PD tick of every
    20 ms control period; similarity = Pearson correlation per motor after the first 1.2 s.
 2. **Joint-target mapping** (Gu et al.): a policy trained on the template whose action is a desired
-   *serial* joint position tracked by a PD in serial joint space (:class:`JointTargetEnv`,
-   defined here because HopperEnv only has the parallel-space PD); on the stand-in the serial
+   *serial* joint position tracked by a PD in serial joint space (HopperEnv with
+   ``EnvConfig.low_level='serial_pd'``); on the stand-in the serial
    targets go through IK^P(FK^S(·)) to motor targets, tracked by a motor PD whose gains are chosen
    empirically (a grid, best survival then speed error). Needs --joint-target-policy DIR or
    --train-joint-target (trains one with the --preset budget into OUT/joint_target/); without
@@ -49,7 +49,7 @@ from omega.deploy import (  # noqa: E402
     DeploymentLoop, JointTargetActions, LoopConfig, MotorModelConfig, StandInBackend, TorqueMappingActions,
     load_checkpoint_policy,
 )
-from omega.kin import DEFAULT_TEMPLATE, fk, ik_jacobian, serial_ik, serial_jacobian, serial_to_parallel  # noqa: E402
+from omega.kin import fk  # noqa: E402
 from omega.physics import robot as rb  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
@@ -65,9 +65,6 @@ FALL_BASE_HEIGHT_M = 0.15  # HopperEnv.min_base_height_m: the stand-in counts as
 # Motor PD gains tried for the joint-target mapping on the stand-in (empirical choice).
 JT_KP_GRID = (5.0, 10.0, 20.0, 40.0)
 JT_KD_GRID = (0.2, 0.5, 1.0)
-# Serial action of the joint-target baseline: q^S = nominal^S + scale·a (chosen: ±1 spans about
-# what ±0.5 rad on the motors spans: roll/pitch ±0.3 rad, length ±0.08 m).
-SERIAL_ACTION_SCALE = (0.3, 0.3, 0.08)
 
 
 # --------------------------------------------------------------------------------------------
@@ -75,67 +72,14 @@ SERIAL_ACTION_SCALE = (0.3, 0.3, 0.08)
 # --------------------------------------------------------------------------------------------
 
 
-class JointTargetEnv(HopperEnv):
-    """HopperEnv whose action is a desired serial joint position q^S_des = nominal^S + scale·a
-    (clipped to the template's ranges), tracked by PD^S: τ^S = K_S (q^S_des − q^S) − D_S q̇^S.
-
-    K_S, D_S = Kp·diag(MᵀM), Kd·diag(MᵀM) with M = ∂q^P/∂q^S at the nominal pose: the paper's
-    motor PD reflected to the serial joints (roll/pitch ≈ 39 N·m/rad, length ≈ 1986 N/m for
-    Kp 20), randomized by the env's kp/kd scales. The motors' limits still hold: τ^S is mapped to
-    the equivalent motor torques τ^P = M⁻ᵀ τ^S, clipped to the AK60-6 envelope and mapped back.
-    The observation keeps HopperEnv's layout; its "previous target" slot holds q^S_des.
-
-    The hook HopperEnv would need instead of this subclass: an option selecting the low-level
-    controller (``'parallel_pd'`` | ``'serial_pd'`` with serial gains) and the action space
-    (motor targets | serial joint targets) in ``motor_targets``/``leg_torques``, and an
-    initial "previous target" that follows the action space in ``reset``.
-    """
-
-    def __init__(self, config: EnvConfig = EnvConfig(), serial_scale=SERIAL_ACTION_SCALE):
-        super().__init__(config)
-        foot = fk(self._nominal_motor)
-        self.serial_nominal = serial_ik(foot)
-        m = ik_jacobian(foot) @ serial_jacobian(self.serial_nominal)
-        g = jnp.diag(m.T @ m)
-        self.kp_serial, self.kd_serial = self.config.kp * g, self.config.kd * g
-        self.serial_scale = jnp.asarray(serial_scale, jnp.float32)
-        t = DEFAULT_TEMPLATE
-        self._s_low = jnp.array([t.roll_range[0], t.pitch_range[0], t.length_range[0]])
-        self._s_high = jnp.array([t.roll_range[1], t.pitch_range[1], t.length_range[1]])
-
-    def motor_targets(self, action):
-        if action.shape[-1:] != (3,):
-            raise ValueError(f"action must have shape (3,), got {action.shape}")
-        return jnp.clip(self.serial_nominal + self.serial_scale * action, self._s_low, self._s_high)
-
-    def leg_torques(self, qs, qds, target, params):
-        pst = serial_to_parallel(qs, qds, params.leg)
-        kp = self.kp_serial * params.kp / self.config.kp
-        kd = self.kd_serial * params.kd / self.config.kd
-        tau_s = kp * (target - qs) - kd * qds
-        m = pst.ik_jac @ pst.serial_jac  # ∂q^P/∂q^S; τ^S = Mᵀ τ^P
-        tau_p = jnp.linalg.solve(m.T, tau_s)
-        tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
-        return m.T @ tau_p, tau_p, pst
-
-    def reset(self, key):
-        s = super().reset(key)
-        nom = self.serial_nominal.astype(jnp.float32)
-
-        def patch(obs):
-            obs = dict(obs)
-            obs["state"] = obs["state"].at[14:17].set(nom)
-            obs["history"] = obs["history"].at[:, 14:17].set(nom)
-            obs["privileged_state"] = obs["privileged_state"].at[14:17].set(nom)
-            return obs
-
-        obs = patch(s.obs)
-        info = dict(s.info)
-        info["final_obs"] = obs
-        return s.replace(obs=obs, info=info, prev_target=nom, history=obs["history"])
+def joint_target_env(config: EnvConfig = EnvConfig()) -> HopperEnv:
+    """HopperEnv whose action is a desired serial joint position tracked by a PD in serial joint
+    space (``EnvConfig.low_level='serial_pd'``; gains: the paper's motor PD reflected to the serial
+    joints at the nominal pose, roll/pitch ≈ 39 N·m/rad, length ≈ 1986 N/m for Kp 20)."""
+    return HopperEnv(dataclasses.replace(config, low_level="serial_pd"))
 
 
-def joint_target_actions(env: JointTargetEnv) -> JointTargetActions:
+def joint_target_actions(env: HopperEnv) -> JointTargetActions:
     return JointTargetActions(np.asarray(env.serial_nominal), np.asarray(env.serial_scale))
 
 
@@ -152,7 +96,7 @@ def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None =
 
     preset = {**PRESETS[preset_name], **{k: v for k, v in (overrides or {}).items() if v is not None}}
     terrain = ALL_TERRAINS if preset["terrain"] == "mixed" else TerrainConfig()
-    env = JointTargetEnv(EnvConfig(terrain=terrain))
+    env = joint_target_env(EnvConfig(terrain=terrain))
     trainer = make_trainer(train_config(preset), env)
     state = jax.jit(trainer.init)(run_key("proposed", 0), variant_array("proposed"))
     run_dir = out_dir / "joint_target" / "train"
@@ -510,7 +454,7 @@ def main(argv=None):
     p.add_argument("--command", type=float, default=COMMAND_M_S[0], help="commanded forward speed [m/s]")
     p.add_argument("--period", type=float, default=PERIOD_S, help="gait period T [s]")
     p.add_argument("--trials", type=int, default=5, help="stand-in episodes per setting (sensor-noise seeds; the paper ran 5 robot trials)")
-    p.add_argument("--joint-target-policy", default=None, help="folder of a trained joint-target policy (JointTargetEnv)")
+    p.add_argument("--joint-target-policy", default=None, help="folder of a trained joint-target policy (low_level='serial_pd')")
     p.add_argument("--train-joint-target", action="store_true", help="train a joint-target policy with the --preset budget if none is given")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="budget for --train-joint-target")
     p.add_argument("--envs", type=int, default=None, help="--train-joint-target: environments (preset default)")
@@ -578,13 +522,13 @@ def main(argv=None):
     sim_jt = real_jt = sims_jt = None
     if jt_dir is None:
         why = ("no joint-target checkpoint: pass --joint-target-policy DIR or --train-joint-target. HopperEnv has only the "
-               "parallel-space PD; experiments.transfer.JointTargetEnv adds the serial-space PD (the hook HopperEnv would need).")
+               "serial-space PD variant is EnvConfig(low_level='serial_pd').")
         result["joint_target"] = {"status": "not run", "reason": why}
         rows.append(_row("joint_target", "not run", "—", notes=why))
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
     else:
         pol_jt = load_checkpoint_policy(jt_dir)
-        env_jt = JointTargetEnv(sim_env_config(a.seconds))
+        env_jt = joint_target_env(sim_env_config(a.seconds))
         sim_jt = run_training_sim(env_jt, pol_jt, a.seconds, command, period)
         m_sim_jt = episode_metrics(sim_jt, command)
         jt_map = lambda: joint_target_actions(env_jt)  # noqa: E731
@@ -603,7 +547,7 @@ def main(argv=None):
         result["joint_target"] = {"status": "ran", "policy": pol_jt.info, "training_sim": m_sim_jt, "gain_grid": grid,
                                   "best_gains": {"kp": best["kp"], "kd": best["kd"]},
                                   "serial_pd_gains_training": {"kp": np.asarray(env_jt.kp_serial).tolist(), "kd": np.asarray(env_jt.kd_serial).tolist()},
-                                  "serial_action_scale": list(SERIAL_ACTION_SCALE)}
+                                  "serial_action_scale": list(env_jt.config.serial_action_scale)}
         paper = next(g for g in grid if g["kp"] == 20.0 and g["kd"] == 0.5)
         rows.append(_row("joint_target", "ran", "training sim (template + serial PD, nominal)", single=m_sim_jt,
                          notes="PD^S = motor PD reflected to the serial joints at the nominal pose"))

@@ -236,3 +236,37 @@ def test_planar_mode_keeps_body_in_plane():
         pos, rpy = np.asarray(s.info["base_pos"]), np.asarray(s.info["base_rpy"])
         assert abs(pos[1]) < 1e-9 and abs(rpy[0]) < 1e-6 and abs(rpy[2]) < 1e-6
     assert env2.mj_model.nq == 6
+
+
+def test_serial_pd_low_level():
+    """low_level='serial_pd' (the joint-target baseline): τ^S is the serial PD law itself where the
+    envelope does not bind; the motor torques are its equivalent (foot force and power balance
+    τ^S·q̇^S = τ^P·q̇^P, with q̇^P = M q̇^S by central differences of IK^P(FK^S)); the envelope
+    holds; the reset's previous-target slot is the serial nominal pose; a bad name is refused."""
+    from omega.kin import ik
+
+    e = HopperEnv(EnvConfig(low_level="serial_pd", randomization=RandomizationConfig.off()))
+    s = jax.jit(e.reset)(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(s.obs["state"][14:17]), np.asarray(e.serial_nominal), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(e.motor_targets(jnp.array([1.0, -1.0, 0.5]))),
+                               np.asarray(e.serial_nominal) + np.array([0.3, -0.3, 0.04]), atol=1e-6)
+    torques = jax.jit(e.leg_torques)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(20):
+        qs = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.36, 0.46)])
+        qds = rng.normal(size=3) * 0.2
+        target = np.asarray(e.serial_nominal) + rng.uniform(-0.03, 0.03, 3)
+        tau_s, tau_p, pst = map(lambda x: x, torques(jnp.asarray(qs), jnp.asarray(qds), jnp.asarray(target), s.params))
+        lim = np.asarray(rb.motor_torque_limit(pst.qd, s.params.motor_strength))
+        assert np.all(np.abs(np.asarray(tau_p)) <= lim + 1e-5)
+        h = 1e-4
+        qd_p = (np.asarray(ik(serial_fk(jnp.asarray(qs + h * qds)))) - np.asarray(ik(serial_fk(jnp.asarray(qs - h * qds))))) / (2 * h)
+        np.testing.assert_allclose(float(np.dot(tau_s, qds)), float(np.dot(tau_p, qd_p)), rtol=2e-2, atol=2e-3)
+        if np.all(np.abs(np.asarray(tau_p)) < 0.95 * lim):
+            law = np.asarray(e.kp_serial) * (target - qs) - np.asarray(e.kd_serial) * qds
+            np.testing.assert_allclose(np.asarray(tau_s), law, rtol=1e-3, atol=1e-3)
+            checked += 1
+    assert checked >= 5
+    with pytest.raises(ValueError, match="low_level"):
+        HopperEnv(EnvConfig(low_level="serial"))

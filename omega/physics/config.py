@@ -116,6 +116,13 @@ class EnvConfig:
     # action: a = nominal + scale·raw, clipped to the motor range
     nominal_motor_rad: float = 0.3  # chosen: foot ≈ 0.42 m below the hip plane
     action_scale_rad: float = 0.5  # chosen
+    # Low-level controller. "parallel_pd" (the paper's): the action is a motor target, PD in motor
+    # space, torque map to the template. "serial_pd" (the joint-target baseline of the transfer
+    # comparison): the action is a serial joint target q^S = nominal^S + serial_action_scale·raw
+    # (clipped to the template's ranges), PD in serial space with the motor gains reflected to the
+    # serial joints at the nominal pose; the motor envelope still applies (through M = ∂q^P/∂q^S).
+    low_level: str = "parallel_pd"
+    serial_action_scale: tuple = (0.3, 0.3, 0.08)  # chosen: roll, pitch [rad], length [m]; ±1 ≈ ±0.5 rad on the motors
     # initial state
     init_height_m: float = 0.05  # chosen: foot this far above the ground at reset
     init_tilt_rad: float = 0.05  # chosen: roll/pitch uniform in ±this
@@ -145,6 +152,9 @@ class EnvConfig:
         return int(round(self.episode_length_s * self.policy_hz))
 
 
+LOW_LEVELS = ("parallel_pd", "serial_pd")
+
+
 def validate(cfg: EnvConfig) -> EnvConfig:
     """Raise ``ValueError`` with a clear message for a bad configuration; return it otherwise."""
     ratio = cfg.pd_hz / cfg.policy_hz
@@ -166,6 +176,10 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     unknown = [n for n, _ in cfg.rewards.weights if n not in REWARD_TERMS]
     if unknown:
         raise ValueError(f"unknown reward term(s) {unknown}; known: {REWARD_TERMS}")
+    if cfg.low_level not in LOW_LEVELS:
+        raise ValueError(f"low_level must be one of {LOW_LEVELS}, got {cfg.low_level!r}")
+    if len(cfg.serial_action_scale) != 3:
+        raise ValueError(f"serial_action_scale must have 3 entries (roll, pitch, length), got {cfg.serial_action_scale}")
     if len(cfg.push.scheduled_velocity_m_s) != 3:
         raise ValueError("push.scheduled_velocity_m_s must have 3 components (world x, y, z)")
     return cfg

@@ -25,7 +25,10 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from omega.kin import ParallelLeg, PDGains, parallel_to_serial_torque, serial_fk, torque_map
+from omega.kin import (
+    DEFAULT_TEMPLATE, ParallelLeg, PDGains, ik_jacobian, parallel_to_serial_torque, serial_fk, serial_jacobian,
+    serial_to_parallel, torque_map,
+)
 from omega.kin.geometry import DEFAULT_LEG
 from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
@@ -136,6 +139,19 @@ class HopperEnv:
         self._data0 = mjx.make_data(self.mj_model)
         self._nominal_motor = jnp.full(3, cfg.nominal_motor_rad)
         self._q_min, self._q_max = DEFAULT_LEG.q_min, DEFAULT_LEG.q_max
+        self.serial_pd = cfg.low_level == "serial_pd"
+        if self.serial_pd:  # the joint-target baseline (EnvConfig.low_level)
+            foot0 = fk(self._nominal_motor)
+            self.serial_nominal = serial_ik(foot0)
+            m = ik_jacobian(foot0) @ serial_jacobian(self.serial_nominal)  # ∂q^P/∂q^S at the nominal pose
+            g = jnp.diag(m.T @ m)
+            self.kp_serial, self.kd_serial = cfg.kp * g, cfg.kd * g  # [N·m/rad | N/m], [N·m·s/rad | N·s/m]
+            self.serial_scale = jnp.asarray(cfg.serial_action_scale, jnp.float32)
+            t = DEFAULT_TEMPLATE
+            self._s_low = jnp.array([t.roll_range[0], t.pitch_range[0], t.length_range[0]])
+            self._s_high = jnp.array([t.roll_range[1], t.pitch_range[1], t.length_range[1]])
+        # the target the low level holds at reset (also the observation's "previous target")
+        self._initial_target = self.serial_nominal.astype(jnp.float32) if self.serial_pd else self._nominal_motor
         if self.hfield is not None:
             self._heights = jnp.asarray(self.hfield.heights, jnp.float32)
             self._tiles = jnp.asarray(self.hfield.tile_centers.reshape(-1, 3), jnp.float32)
@@ -241,7 +257,7 @@ class HopperEnv:
             qpos = qpos.at[idx.base_qpos[3:7]].set(_rpy_to_quat(roll, pitch, yaw))
         qpos = qpos.at[idx.leg_qpos].set(qs - jnp.array([0.0, 0.0, NOMINAL_LENGTH_M]))
         data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
-        prev_target = self._nominal_motor
+        prev_target = self._initial_target
         zeros3 = jnp.zeros(3)
         obs_t, priv, target, extras = self._observe(data, params, jnp.int32(0), prev_target, zeros3, zeros3, k_obs)
         history = jnp.tile(obs_t[None], (cfg.history_len, 1))
@@ -309,19 +325,32 @@ class HopperEnv:
         return obs_t, priv, target, extras
 
     def motor_targets(self, action: jnp.ndarray) -> jnp.ndarray:
-        """Raw policy action (3,) → desired motor angles [rad]: nominal + scale·action, clipped to
-        the motor range."""
+        """Raw policy action (3,) → the low level's target: desired motor angles [rad]
+        (nominal + scale·action, clipped to the motor range) or, with ``low_level='serial_pd'``,
+        desired serial joints (roll, pitch [rad], length [m]) clipped to the template's ranges."""
         if action.shape[-1:] != (ACTION_SIZE,):
             raise ValueError(f"action must have shape ({ACTION_SIZE},) (desired motor offsets), got {action.shape}")
+        if self.serial_pd:
+            return jnp.clip(self.serial_nominal + self.serial_scale * action, self._s_low, self._s_high)
         a = self._nominal_motor + self.config.action_scale_rad * action
         return jnp.clip(a, self._q_min, self._q_max)
 
-    @staticmethod
-    def leg_torques(qs, qds, target, params: EpisodeParams):
-        """The control path of one PD period: q^P, q̇^P from the template state, the PD in
-        parallel space, the AK60-6 envelope on τ^P, then τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P.
+    def leg_torques(self, qs, qds, target, params: EpisodeParams):
+        """The control path of one PD period. ``parallel_pd``: q^P, q̇^P from the template state,
+        the PD in parallel space, the AK60-6 envelope on τ^P, then τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P.
+        ``serial_pd``: τ^S = K_S (q^S_des − q^S) − D_S q̇^S (gains scaled by the episode's kp/kd
+        randomization), mapped to the equivalent motor torques τ^P = M⁻ᵀτ^S (M = ∂q^P/∂q^S),
+        clipped to the envelope and mapped back.
 
         Returns ``(tau_s, tau_p, parallel_state)``."""
+        if self.serial_pd:
+            pst = serial_to_parallel(qs, qds, params.leg)
+            kp = self.kp_serial * params.kp / self.config.kp
+            kd = self.kd_serial * params.kd / self.config.kd
+            tau_s = kp * (target - qs) - kd * qds
+            m = pst.ik_jac @ pst.serial_jac  # ∂q^P/∂q^S; τ^S = Mᵀ τ^P
+            tau_p = rb.clip_motor_torque(jnp.linalg.solve(m.T, tau_s), pst.qd, params.motor_strength)
+            return m.T @ tau_p, tau_p, pst
         _, tau_p, pst = torque_map(qs, qds, target, PDGains(params.kp, params.kd), params.leg)
         tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
         return parallel_to_serial_torque(tau_p, pst), tau_p, pst
