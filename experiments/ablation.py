@@ -44,10 +44,10 @@ CPU_GRID_SPEEDS = (-0.3, 0.0, 0.3, 0.5)
 CPU_GRID_PERIODS = (0.36, 0.40, 0.48)
 
 
-def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123):
+def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=()):
     """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes.
     Returns dict of arrays with shape (runs, len(periods), len(speeds), episodes)."""
-    env = eval_env(preset)
+    env = eval_env(preset, overrides=overrides)
     policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
     steps = int(round(preset["eval_seconds"] * env.config.policy_hz))
     evaluate = make_evaluator(env, policy, steps)
@@ -143,7 +143,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     runs = run_list(variants, preset["seeds"])
     t_start = time.perf_counter()
-    env = training_env(preset)
+    env = training_env(preset, overrides=a.env)
     tcfg = train_config(preset)
     trainer = make_trainer(tcfg, env)
     state = init_sweep(trainer, runs)
@@ -173,7 +173,7 @@ def main(argv=None):
     speeds = CPU_GRID_SPEEDS if a.preset == "cpu" else GRID_SPEEDS
     periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
     print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
-    res = evaluate_sweep(trainer, state, preset, speeds, periods)
+    res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=a.env)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
     import json
@@ -211,7 +211,7 @@ def main(argv=None):
     ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
     write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
-                                   "calls": len(calls), "preset": preset,
+                                   "calls": len(calls), "preset": preset, "env_overrides": a.env,
                                    "iterations_trained": iterations, "env_steps_per_run": env_steps,
                                    "device": jax.devices()[0].device_kind})
     figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)

@@ -14,7 +14,7 @@ import numpy as np
 from omega.agents.config import PPOConfig, TrainConfig
 from omega.agents.train import make_trainer
 from omega.agents.variants import VARIANTS, variant_array
-from omega.physics.config import EnvConfig, PushConfig
+from omega.physics.config import EnvConfig, PushConfig, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig
 
@@ -36,6 +36,9 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--envs", type=int, default=None, help="environments per training run (preset default)")
     p.add_argument("--chunks", type=int, default=None, help="training chunks (budget = chunks x iterations per chunk)")
     p.add_argument("--iterations-per-chunk", type=int, default=None, help="PPO iterations per chunk (one XLA program)")
+    p.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one EnvConfig setting of the training env (repeatable), e.g. rewards.weights.alive=1.0, "
+                        "randomization.friction=(0.3,1.0), low_level=serial_pd (omega.physics.config.override)")
     p.add_argument("--train-minutes", type=float, default=None,
                    help="wall-clock budget of this call's training [min], compile included: stops after the chunk "
                         "that would overrun it (checkpointed; the same --out resumes). Default: no budget")
@@ -57,14 +60,22 @@ def time_budget_s(args) -> float | None:
     return None if m is None else 60.0 * m
 
 
-def training_env(preset: dict, planar: bool = False) -> HopperEnv:
+def training_env(preset: dict, planar: bool = False, overrides=()) -> HopperEnv:
+    """The preset's training env, with ``--env NAME=VALUE`` overrides applied."""
     terrain = ALL_TERRAINS if preset["terrain"] == "mixed" else TerrainConfig()
-    return HopperEnv(EnvConfig(terrain=terrain, planar=planar))
+    try:
+        cfg = override(EnvConfig(terrain=terrain, planar=planar), overrides)
+    except ValueError as e:
+        raise SystemExit(f"--env: {e}")
+    return HopperEnv(cfg)
 
 
-def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None, terrain: TerrainConfig | None = None) -> HopperEnv:
-    return HopperEnv(EnvConfig(terrain=terrain or TerrainConfig(), planar=planar, episode_length_s=preset["eval_seconds"] + 1.0,
-                               push=push or PushConfig(random_interval_s=0.0)))
+def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None, terrain: TerrainConfig | None = None,
+             overrides=()) -> HopperEnv:
+    """The evaluation env (flat unless ``terrain``, no random pushes), ``--env`` overrides applied on top."""
+    cfg = EnvConfig(terrain=terrain or TerrainConfig(), planar=planar, episode_length_s=preset["eval_seconds"] + 1.0,
+                    push=push or PushConfig(random_interval_s=0.0))
+    return HopperEnv(override(cfg, overrides))
 
 
 def train_config(preset: dict) -> TrainConfig:

@@ -270,3 +270,22 @@ def test_serial_pd_low_level():
     assert checked >= 5
     with pytest.raises(ValueError, match="low_level"):
         HopperEnv(EnvConfig(low_level="serial"))
+
+
+def test_config_override():
+    """--env NAME=VALUE: nested fields, one reward weight, tuples, strings; wrong names, types and
+    shapes are refused with the name in the message; the result is validated."""
+    from omega.physics.config import override
+
+    c = override(EnvConfig(), ["rewards.weights.alive=1.25", "randomization.friction=(0.3, 1.0)", "low_level=serial_pd",
+                               "push.random_interval_s=0", "kp=25"])
+    assert dict(c.rewards.weights)["alive"] == 1.25
+    assert dict(c.rewards.weights)["tracking_lin_vel"] == dict(EnvConfig().rewards.weights)["tracking_lin_vel"]
+    assert c.randomization.friction == (0.3, 1.0) and c.low_level == "serial_pd"
+    assert c.push.random_interval_s == 0.0 and isinstance(c.push.random_interval_s, float) and c.kp == 25.0
+    for bad, msg in (("rewards.weights.jump=1", "unknown reward term"), ("randomization.fricton=(0,1)", "no field"),
+                     ("randomization.friction=0.5", "tuple"), ("randomization.friction=(0.1,0.2,0.3)", "needs 2"),
+                     ("kp=fast", "float"), ("rewards=1", "group"), ("low_level=serial", "low_level"),
+                     ("randomization.friction=(1.0, 0.3)", "min"), ("kp", "NAME=VALUE")):
+        with pytest.raises(ValueError, match=msg):
+            override(EnvConfig(), [bad])

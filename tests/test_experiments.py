@@ -22,3 +22,30 @@ def test_recovery_time_on_a_synthetic_push():
     # a fall (alive drops to 0 and stays) is never a recovery
     alive = (t < 6.5).astype(float)
     assert np.isnan(recovery_time(t, speed_err, sched_err, period, push, alive))
+
+
+def test_plot_training_reads_a_sweep(tmp_path):
+    """plot_training groups a sweep's rows by run, keeps iteration order, turns nulls into NaN,
+    colours runs by variant in experiments.ablation's run order, and writes the figure."""
+    import json
+
+    import numpy as np
+
+    from experiments import plot_training as pt
+
+    rows = [{"chunk": 0, "run": r, "iteration": i, "episode_return": None if (r, i) == (1, 2) else 10 * r + i}
+            for i in (1, 2, 3) for r in range(6)]
+    f = tmp_path / "train" / "metrics.jsonl"
+    f.parent.mkdir()
+    f.write_text("\n".join(json.dumps(x) for x in rows) + "\n")
+    assert pt.find_metrics(tmp_path) == f
+    runs = pt.load_rows(f)
+    assert sorted(runs) == list(range(6))
+    np.testing.assert_array_equal(runs[4]["iteration"], [1, 2, 3])
+    np.testing.assert_array_equal(runs[4]["episode_return"], [41, 42, 43])
+    assert np.isnan(runs[1]["episode_return"][1])
+    names, colours = pt.run_labels(6, 2)
+    assert names == ["proposed", "proposed", "estimation_only", "estimation_only", "latent_only", "latent_only"]
+    assert pt.run_labels(6, None)[1] is None
+    out = pt.plot(runs, tmp_path / "c.png", 2, "t")
+    assert out.stat().st_size > 10_000

@@ -183,3 +183,60 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     if len(cfg.push.scheduled_velocity_m_s) != 3:
         raise ValueError("push.scheduled_velocity_m_s must have 3 components (world x, y, z)")
     return cfg
+
+
+def override(cfg: EnvConfig, assignments) -> EnvConfig:
+    """A copy of ``cfg`` with ``"dotted.name=value"`` assignments applied (the experiments'
+    ``--env`` option), validated.
+
+    ``value`` is a Python literal (``0.5``, ``(0.2, 1.0)``, ``'serial_pd'``, ``True``; a bare word
+    is taken as a string). ``rewards.weights.<term>=w`` sets one reward weight (0 turns a term off).
+    Examples: ``rewards.weights.alive=1.0``, ``randomization.friction=(0.3,1.0)``,
+    ``low_level=serial_pd``, ``push.random_interval_s=0``. Raises ValueError naming the bad part.
+    """
+    import ast
+
+    for item in assignments or ():
+        if "=" not in item:
+            raise ValueError(f"--env expects NAME=VALUE, got {item!r}")
+        name, text = (x.strip() for x in item.split("=", 1))
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        if isinstance(value, list):
+            value = tuple(value)
+        parts = name.split(".")
+        if parts[:2] == ["rewards", "weights"] and len(parts) == 3:
+            if parts[2] not in REWARD_TERMS:
+                raise ValueError(f"unknown reward term {parts[2]!r}; known: {REWARD_TERMS}")
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            w = dict(cfg.rewards.weights)
+            w[parts[2]] = float(value)
+            cfg = dataclasses.replace(cfg, rewards=dataclasses.replace(cfg.rewards, weights=tuple(w.items())))
+            continue
+        cfg = _set_path(cfg, parts, value, name)
+    return validate(cfg)
+
+
+def _set_path(obj, parts, value, full):
+    if not dataclasses.is_dataclass(obj):
+        raise ValueError(f"{full}: {type(obj).__name__} has no fields")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    if parts[0] not in fields:
+        raise ValueError(f"{full}: no field {parts[0]!r} in {type(obj).__name__}; fields: {sorted(fields)}")
+    old = getattr(obj, parts[0])
+    if len(parts) > 1:
+        return dataclasses.replace(obj, **{parts[0]: _set_path(old, parts[1:], value, full)})
+    if dataclasses.is_dataclass(old):
+        raise ValueError(f"{full} is a group of settings; set one of its fields ({full}.<field>=...)")
+    if isinstance(old, bool) != isinstance(value, bool) or (
+            isinstance(old, (int, float)) and not isinstance(value, (int, float))) or (
+            isinstance(old, tuple) and not isinstance(value, tuple)) or (isinstance(old, str) and not isinstance(value, str)):
+        raise ValueError(f"{full} is a {type(old).__name__} ({old!r}); got {value!r}")
+    if isinstance(old, tuple) and len(old) != len(value):
+        raise ValueError(f"{full} needs {len(old)} values like {old!r}; got {value!r}")
+    if isinstance(old, float) and isinstance(value, int):
+        value = float(value)
+    return dataclasses.replace(obj, **{parts[0]: value})
