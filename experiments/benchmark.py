@@ -105,7 +105,37 @@ def bench_env(batches, steps: int = 20):
     return rows
 
 
-def bench_train(num_envs: int, sweep: int, iterations: int):
+def bench_rollout(num_envs: int, iterations: int):
+    """The rollout alone (env steps + encoder/actor/critic inference, no PPO update), scanned
+    ``iterations`` times at fixed parameters: training minus this is the update's cost."""
+    from omega.agents.config import TrainConfig
+    from omega.agents.rollout import make_rollout
+    from omega.agents.train import make_trainer
+    from omega.agents.variants import variant_array
+    from omega.physics.config import EnvConfig
+    from omega.physics.env import HopperEnv
+
+    env = HopperEnv(EnvConfig())
+    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
+    trainer = make_trainer(cfg, env)
+    rollout = make_rollout(env, trainer.networks, cfg)
+    st = jax.jit(trainer.init)(jax.random.PRNGKey(0), variant_array("proposed"))
+
+    def many(st):
+        def body(c, k):
+            es, tr = c
+            es, tr, _, _ = rollout(st.params, st.obs_stats, st.variant, es, tr, k)
+            return (es, tr), None
+
+        return jax.lax.scan(body, (st.env_state, st.tracker), jax.random.split(st.rng, iterations))[0]
+
+    first, best = _timeit(jax.jit(many), st, repeats=2)
+    sps = num_envs * cfg.num_steps * iterations / best
+    return [{"layer": "rollout only (1 run)", "batch": num_envs, "compile_s": first, "steps_per_s": sps,
+             "peak_mem_mb": _peak_memory_mb()}]
+
+
+def bench_train(num_envs: int, sweep: int, iterations: int, profile_dir: str | None = None):
     from omega.agents.config import TrainConfig
     from omega.agents.train import make_trainer
     from omega.agents.variants import variant_array
@@ -116,18 +146,29 @@ def bench_train(num_envs: int, sweep: int, iterations: int):
     cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
     trainer = make_trainer(cfg, env)
     rows = []
+    init = jax.jit(trainer.init)
     for runs in sorted({1, sweep}):
+        if runs > 1 and jax.default_backend() == "cpu":
+            print(f"[benchmark] skipping the {runs}-run vmapped sweep on the CPU: nested batched LAPACK inside MJX "
+                  f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
+            continue
         keys = jax.random.split(jax.random.PRNGKey(0), runs)
-        variants = jnp.stack([variant_array(v) for v in (["proposed", "estimation_only", "latent_only"] * runs)[:runs]])
-        state = jax.jit(jax.vmap(trainer.init))(keys, variants)
+        names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
+        # one jitted init per run, stacked (a vmapped orthogonal init is a batched QR: see init_sweep)
+        state = jax.tree.map(lambda *x: jnp.stack(x), *[init(k, variant_array(v)) for k, v in zip(keys, names)])
         chunk = jax.jit(jax.vmap(trainer.train_chunk))
         t0 = time.perf_counter()
         state, _ = chunk(state)
         jax.block_until_ready(state)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        state, _ = chunk(state)
-        jax.block_until_ready(state)
+        if profile_dir and runs == 1:  # a jax.profiler trace of one steady-state chunk (TensorBoard / Perfetto)
+            with jax.profiler.trace(profile_dir):
+                state, _ = chunk(state)
+                jax.block_until_ready(state)
+        else:
+            state, _ = chunk(state)
+            jax.block_until_ready(state)
         dt = time.perf_counter() - t0
         sps = runs * num_envs * cfg.num_steps * iterations / dt
         rows.append({"layer": f"train iteration ({runs} run{'s' if runs > 1 else ''})", "batch": num_envs * runs,
@@ -137,12 +178,13 @@ def bench_train(num_envs: int, sweep: int, iterations: int):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", default="kin,env,train", help="comma list of sections: kin, env, train")
+    p.add_argument("--only", default="kin,env,train", help="comma list of sections: kin, env, rollout, train")
     p.add_argument("--kin-batch", default="1,65536", help="kinematics batch sizes")
     p.add_argument("--env-batch", default="256", help="environment batch sizes")
     p.add_argument("--train-envs", type=int, default=256, help="environments per training run")
     p.add_argument("--sweep", type=int, default=15, help="runs in the vmapped sweep (3 variants x 5 seeds = 15)")
     p.add_argument("--train-iterations", type=int, default=2, help="iterations per timed chunk")
+    p.add_argument("--profile", default=None, help="write a jax.profiler trace of one single-run training chunk to this folder")
     p.add_argument("--out", default="runs/benchmark.json", help="JSON output path")
     a = p.parse_args(argv)
     enable_compilation_cache()
@@ -153,8 +195,14 @@ def main(argv=None):
     if "env" in only:
         rows += bench_env([int(b) for b in a.env_batch.split(",")])
     raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
+    if "rollout" in only:
+        ro = bench_rollout(a.train_envs, a.train_iterations)
+        for r in ro:
+            if a.train_envs in raw:
+                r["ratio"] = r["steps_per_s"] / raw[a.train_envs]
+        rows += ro
     if "train" in only:
-        tr = bench_train(a.train_envs, a.sweep, a.train_iterations)
+        tr = bench_train(a.train_envs, a.sweep, a.train_iterations, a.profile)
         for r in tr:
             if a.train_envs in raw:
                 r["ratio"] = r["steps_per_s"] / raw[a.train_envs] / (r["batch"] // a.train_envs)

@@ -39,6 +39,16 @@ def test_quickstart_notebook(tmp_path, monkeypatch):
     run_notebook("quickstart.ipynb", tmp_path, monkeypatch)
     assert (tmp_path / "quickstart" / "train" / "checkpoints").is_dir()
     assert (tmp_path / "quickstart" / "deploy" / "policy.onnx").is_file()
+    # the video cell renders wherever a GL backend works (OSMesa on this CPU, if installed)
+    import os
+    import subprocess
+    import sys
+
+    probe = subprocess.run([sys.executable, "-c", "from omega.viz import gl_available; import sys; sys.exit(1 if gl_available() else 0)"],
+                           env=dict(os.environ, MUJOCO_GL="osmesa"), capture_output=True)
+    if probe.returncode == 0:
+        gif = tmp_path / "quickstart" / "rollout.gif"
+        assert gif.is_file() and gif.stat().st_size > 1000
 
 
 @pytest.mark.parametrize("name", ["quickstart.ipynb", "kinematics.ipynb"])
