@@ -228,7 +228,10 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     keys = jax.random.split(jax.random.PRNGKey(a.seed), a.trials)  # the same trials for both controllers
-    policy = load_proposed(a.policy, a.preset, a.policy_seed) if a.policy else None
+    try:
+        policy = load_proposed(a.policy, a.preset, a.policy_seed) if a.policy else None
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"[slope] --policy {a.policy}: {e}")
     terrains = ["slope"] + ([] if a.no_flat else ["flat"])
     results, curves, traces = {}, {}, {}
     for terrain in terrains:

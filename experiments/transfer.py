@@ -484,7 +484,10 @@ def main(argv=None):
     rows = []
 
     # ---- row 1: torque mapping
-    pol = load_checkpoint_policy(a.policy)
+    try:
+        pol = load_checkpoint_policy(a.policy)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"[transfer] --policy {a.policy}: {e}")
     print(f"[transfer] torque-mapping policy: {pol.info['path']} run {pol.info['run_index']} (iteration {pol.info['iteration']})", flush=True)
     env = HopperEnv(sim_env_config(a.seconds))
     tm_map = lambda: TorqueMappingActions.from_env_config(env.config)  # noqa: E731
@@ -527,7 +530,10 @@ def main(argv=None):
         rows.append(_row("joint_target", "not run", "—", notes=why))
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
     else:
-        pol_jt = load_checkpoint_policy(jt_dir)
+        try:
+            pol_jt = load_checkpoint_policy(jt_dir)
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            raise SystemExit(f"[transfer] joint-target policy {jt_dir}: {e}")
         env_jt = joint_target_env(sim_env_config(a.seconds))
         sim_jt = run_training_sim(env_jt, pol_jt, a.seconds, command, period)
         m_sim_jt = episode_metrics(sim_jt, command)

@@ -109,12 +109,15 @@ def main(argv=None):
     meta = {"policy": a.policy, "seconds": a.seconds, "command": command, "period": a.period, "fps": VIDEO_FPS}
     for name in [m.strip() for m in a.models.split(",") if m.strip()]:
         t0 = time.perf_counter()
-        if name == "template":
-            model, qpos, texts, info = template_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period, size)
-        elif name == "parallel":
-            model, qpos, texts, info = parallel_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period)
-        else:
-            raise SystemExit(f"unknown model {name!r}: choose template, parallel")
+        try:
+            if name == "template":
+                model, qpos, texts, info = template_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period, size)
+            elif name == "parallel":
+                model, qpos, texts, info = parallel_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period)
+            else:
+                raise SystemExit(f"unknown model {name!r}: choose template, parallel")
+        except (FileNotFoundError, KeyError) as e:
+            raise SystemExit(f"[video] --policy {a.policy}: {e}")
         frames = render_frames(model, qpos, texts, size)
         path = save_gif(frames, out / f"{name}.gif", VIDEO_FPS)
         meta[name] = {**info, "frames": len(frames), "file": path.name}

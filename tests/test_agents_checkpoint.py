@@ -181,3 +181,26 @@ def test_batched_sweep_run(compiled, tmp_path):
     resumed, _ = run_training(compiled.batched_train_chunk, init, 2, out2, print_fn=lambda s: None)
     assert leaves_equal(resumed, state)
     assert read_rows(out2) == rows
+
+
+def test_time_budget_stops_after_a_chunk_and_resumes(compiled, init_state, uninterrupted, tmp_path):
+    """A wall-clock budget stops training after the chunk that would overrun it (checkpointed,
+    a line printed); the same out_dir then resumes to the state of an uninterrupted run. The
+    chunk function sleeps 0.3 s, so a 0.45 s budget allows exactly one (0.3 + 0.3 > 0.45)."""
+    import time as _time
+
+    full_dir, full_state, _ = uninterrupted
+
+    def slow_chunk(state):
+        _time.sleep(0.3)
+        return compiled.train_chunk(state)
+
+    jax.block_until_ready(compiled.train_chunk(init_state))  # compiled before the clock runs
+    out = str(tmp_path / "budget")
+    lines = []
+    state, _ = run_training(slow_chunk, init_state, 2, out, print_fn=lines.append, time_budget_s=0.45)
+    assert any(line.startswith("time budget") for line in lines)
+    assert int(state.iteration) == int(init_state.iteration) + IPC
+    resumed, _ = run_training(compiled.train_chunk, init_state, 2, out, print_fn=lambda s: None, time_budget_s=60.0)
+    assert leaves_equal(resumed.params, full_state.params)
+    assert [r["iteration"] for r in read_rows(out)] == [r["iteration"] for r in read_rows(full_dir)]

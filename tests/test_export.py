@@ -156,6 +156,31 @@ def test_load_policy_restores_the_requested_run(tmp_path):
     with pytest.raises(FileNotFoundError, match="no trained policy"):
         load_policy(str(tmp_path / "missing"))
 
+    # the policies-only file (what experiments.ablation writes after its evaluation) gives the
+    # same policies as the checkpoint, in a folder of its own and as a file path
+    from types import SimpleNamespace
+
+    from omega.api import POLICIES_FILE, save_policies
+
+    only = tmp_path / "only"
+    only.mkdir()
+    save_policies(only / POLICIES_FILE, SimpleNamespace(**{k: getattr(stacked, k) for k in ("params", "obs_stats", "variant", "iteration")}))
+    for where in (str(only), str(only / POLICIES_FILE)):
+        for run in (("latent_only", 0), ("proposed", 1)):
+            fn, info = load_policy(where, run=run, seeds=2, envs=4)  # envs cannot be checked there: ignored
+            st = states[runs.index(run)]
+            ref = policy(st.params, st.obs_stats, st.variant, obs)[0]
+            np.testing.assert_allclose(np.asarray(fn({"state": obs["state"], "history": obs["history"]})), np.asarray(ref), atol=1e-6, rtol=0)
+            assert info["iteration"] == int(st.iteration)
+    with pytest.raises(KeyError, match="seed 2"):
+        load_policy(str(only), run=("proposed", 2))
+    (only / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(Exception):
+        load_policy(str(only / "bad.npz"))
+    np.savez(only / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not an omega policies file"):
+        load_policy(str(only / "other.npz"))
+
     # the command line exporter on the same checkpoint, and parity with the restored JAX policy
     export_main([str(tmp_path), "--variant", "latent_only", "--seed", "1", "--out", str(tmp_path / "deploy")])
     fn, _ = load_policy(str(tmp_path), run=("latent_only", 1))
