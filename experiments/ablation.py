@@ -20,6 +20,7 @@ cpu_safe_xla_flags()
 
 import argparse  # noqa: E402
 import csv  # noqa: E402
+import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -118,8 +119,6 @@ TIMING_FILE = "timing.jsonl"
 
 def _append_timing(out: Path, row: dict) -> None:
     """One line per call of this command: the study's wall time is the sum over calls."""
-    import json
-
     with open(out / TIMING_FILE, "a") as f:
         f.write(json.dumps(row) + "\n")
 
@@ -176,8 +175,6 @@ def main(argv=None):
     res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=a.env)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
-    import json
-
     calls = [json.loads(x) for x in (out / TIMING_FILE).read_text().splitlines() if x.strip()]
     t_study = sum(c["train_seconds"] for c in calls) + (t_total - t_train)  # every call's training + this evaluation
 

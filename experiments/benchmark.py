@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import subprocess
 import time
@@ -25,7 +24,6 @@ cpu_safe_xla_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 
 def _timeit(fn, *args, repeats: int = 5):
@@ -138,24 +136,22 @@ def bench_rollout(num_envs: int, iterations: int):
 def bench_train(num_envs: int, sweep: int, iterations: int, profile_dir: str | None = None):
     from omega.agents.config import TrainConfig
     from omega.agents.train import make_trainer
-    from omega.agents.variants import variant_array
     from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
+    from experiments.common import init_sweep
 
     env = HopperEnv(EnvConfig())
     cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
     trainer = make_trainer(cfg, env)
     rows = []
-    init = jax.jit(trainer.init)
+
     for runs in sorted({1, sweep}):
         if runs > 1 and jax.default_backend() == "cpu":
             print(f"[benchmark] skipping the {runs}-run vmapped sweep on the CPU: nested batched LAPACK inside MJX "
                   f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
             continue
-        keys = jax.random.split(jax.random.PRNGKey(0), runs)
         names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
-        # one jitted init per run, stacked (a vmapped orthogonal init is a batched QR: see init_sweep)
-        state = jax.tree.map(lambda *x: jnp.stack(x), *[init(k, variant_array(v)) for k, v in zip(keys, names)])
+        state = init_sweep(trainer, [(v, i) for i, v in enumerate(names)])
         chunk = jax.jit(jax.vmap(trainer.train_chunk))
         t0 = time.perf_counter()
         state, _ = chunk(state)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -12,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from omega.agents.config import PPOConfig, TrainConfig
-from omega.agents.train import make_trainer
 from omega.agents.variants import VARIANTS, variant_array
 from omega.physics.config import EnvConfig, PushConfig, override
 from omega.physics.env import HopperEnv

@@ -61,7 +61,7 @@ PERIOD_S = 0.38
 SECONDS = 10.0
 SIMILARITY_AFTER_S = 1.2  # paper: torque patterns align after the first 1.2 s
 MIN_SIMILARITY_SAMPLES = 25  # 0.5 s at 50 Hz: fewer overlapping samples → no correlation reported
-FALL_BASE_HEIGHT_M = 0.15  # HopperEnv.min_base_height_m: the stand-in counts as fallen below this
+FALL_BASE_HEIGHT_M = EnvConfig().min_base_height_m  # the stand-in counts as fallen below this, as HopperEnv does
 # Motor PD gains tried for the joint-target mapping on the stand-in (empirical choice).
 JT_KP_GRID = (5.0, 10.0, 20.0, 40.0)
 JT_KD_GRID = (0.2, 0.5, 1.0)
@@ -80,7 +80,10 @@ def joint_target_env(config: EnvConfig = EnvConfig()) -> HopperEnv:
 
 
 def joint_target_actions(env: HopperEnv) -> JointTargetActions:
-    return JointTargetActions(np.asarray(env.serial_nominal), np.asarray(env.serial_scale))
+    """The deployment-side action map of a ``low_level='serial_pd'`` env: same nominal, scale and
+    joint bounds as the env's ``motor_targets``."""
+    return JointTargetActions(np.asarray(env.serial_nominal), np.asarray(env.serial_scale),
+                              np.asarray(env.serial_low), np.asarray(env.serial_high))
 
 
 def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None = None,

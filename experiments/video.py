@@ -33,7 +33,7 @@ def phase_name(phase: float) -> str:
     return "stance" if phase < 0 else "swing"
 
 
-def template_clip(policy_dir: str, preset: str, seed: int, seconds: float, command, period: float, size):
+def template_clip(policy_dir: str, preset: str, seed: int, seconds: float, command, period: float):
     """(model, qpos (T, nq), texts) of one training-simulation episode at VIDEO_FPS."""
     import jax
     import jax.numpy as jnp
@@ -64,6 +64,7 @@ def template_clip(policy_dir: str, preset: str, seed: int, seconds: float, comma
 def parallel_clip(policy_dir: str, preset: str, seed: int, seconds: float, command, period: float):
     """(model, qpos, texts) of one deployment-loop episode on the closed-chain stand-in."""
     from omega.deploy import DeploymentLoop, LoopConfig, StandInBackend, gait_phase, load_checkpoint_policy
+    from experiments.transfer import FALL_BASE_HEIGHT_M
     from omega.viz import FrameText
 
     policy = load_checkpoint_policy(policy_dir, "proposed", seed, preset=preset)
@@ -71,7 +72,7 @@ def parallel_clip(policy_dir: str, preset: str, seed: int, seconds: float, comma
     cfg = LoopConfig()
     loop = DeploymentLoop(policy, backend, cfg, command=command, period=period)
     log = loop.run(seconds, truth=lambda: {**backend.truth(), "qpos": backend.data.qpos.copy()},
-                   stop_when=lambda tr: "fall" if tr["base_height"] < 0.15 else None)
+                   stop_when=lambda tr: "fall" if tr["base_height"] < FALL_BASE_HEIGHT_M else None)
     every = int(round(cfg.pd_hz / VIDEO_FPS))
     n = len(log["t"])
     idx = np.arange(every - 1, n, every)
@@ -111,7 +112,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         try:
             if name == "template":
-                model, qpos, texts, info = template_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period, size)
+                model, qpos, texts, info = template_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period)
             elif name == "parallel":
                 model, qpos, texts, info = parallel_clip(a.policy, a.preset, a.seed, a.seconds, command, a.period)
             else:

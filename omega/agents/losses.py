@@ -107,11 +107,12 @@ def estimator_loss(nets: Networks, params: Params, history: jax.Array, next_stat
     recon_mse = masked_mean(jnp.mean((recon - next_state) ** 2, axis=-1), weights)
     kl = masked_mean(-0.5 * jnp.sum(1.0 + latent_logvar - latent_mean**2
                                     - jnp.exp(latent_logvar), axis=-1), weights)
-    est_term = jnp.where(on_e, use_estimate * (cfg.velocity_coef * vel_mse + cfg.contact_coef * contact_bce), 0.0)
-    lat_term = jnp.where(on_l, use_latent * (cfg.reconstruction_coef * recon_mse + cfg.beta * kl), 0.0)
-    # reported terms: 0 for a head the variant disables
-    return est_term + lat_term, {"velocity": jnp.where(on_e, vel_mse, 0.0), "contact": jnp.where(on_e, contact_bce, 0.0),
-                                 "reconstruction": jnp.where(on_l, recon_mse, 0.0), "kl_latent": kl}
+    # every term is finite now, so the mask may multiply it
+    loss = (use_estimate * (cfg.velocity_coef * vel_mse + cfg.contact_coef * contact_bce)
+            + use_latent * (cfg.reconstruction_coef * recon_mse + cfg.beta * kl))
+    # reported terms: 0 for a head the variant disables (velocity and KL are 0 there already)
+    return loss, {"velocity": vel_mse, "contact": jnp.where(on_e, contact_bce, 0.0),
+                  "reconstruction": jnp.where(on_l, recon_mse, 0.0), "kl_latent": kl}
 
 
 def total_loss(params: Params, nets: Networks, batch: Batch, variant: jax.Array,

@@ -62,7 +62,6 @@ from typing import Callable, Tuple
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
 from omega.kin import (
     DEFAULT_LEG,
@@ -344,9 +343,7 @@ def slip_substep(env, cfg: SlipConfig, model, data, params, ctrl: SlipState):
     buf = jnp.concatenate([tau_cmd[None], ctrl.tau_buf[:-1]], axis=0)
     lat = jnp.clip(params.latency, 0, MAX_LATENCY_SUBSTEPS)
     tau_p = rb.clip_motor_torque(buf[lat], pst.qd, params.motor_strength)  # same envelope as the env's PD path
-    tau_s = parallel_to_serial_torque(tau_p, pst)
-    data = data.replace(qfrc_applied=jnp.zeros_like(data.qfrc_applied).at[env.index.leg_qvel].set(tau_s))
-    data = mjx.step(model, data)
+    data = env.apply_leg_torque_and_step(model, data, parallel_to_serial_torque(tau_p, pst))
     return data, ctrl.replace(tau_buf=buf, rng=key), tau_p, pst.valid
 
 
@@ -357,8 +354,7 @@ def slip_step(env, env_state, ctrl_state: SlipState, ctrl_cfg: SlipConfig = Slip
     :meth:`HopperEnv.step_no_reset` (``failure`` uses the env's criteria); no auto-reset, reward 0."""
     cfg = env.config
     params = env_state.params
-    model = env.mjx_model.replace(body_mass=params.body_mass, body_ipos=params.body_ipos,
-                                  geom_friction=params.geom_friction)
+    model = env.episode_model(params)
     k_push, k_obs, k_next = jax.random.split(env_state.rng, 3)
     data, pushed = env._push(env_state.data, env_state, k_push)
 
@@ -372,9 +368,7 @@ def slip_step(env, env_state, ctrl_state: SlipState, ctrl_cfg: SlipConfig = Slip
     step_count = env_state.step_count + 1
     obs_t, priv, est_target, ex = env._observe(data, params, step_count, env_state.prev_target, taus[-1], pushed, k_obs)
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)) & jnp.all(jnp.isfinite(obs_t))
-    rpy = ex["base_rpy"]
-    tilt = jnp.arccos(jnp.clip(jnp.cos(rpy[0]) * jnp.cos(rpy[1]), -1.0, 1.0))
-    failure = (tilt > cfg.max_tilt_rad) | (ex["base_height"] < cfg.min_base_height_m) | (~leg_valid) | (~finite)
+    failure = env.failed(ex, leg_valid, finite)
     timeout = step_count >= cfg.episode_steps
     obs_t = jnp.where(finite, obs_t, 0.0)
     priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 from typing import Any, Callable, Dict, Optional, Protocol
 
 import numpy as np
@@ -38,8 +37,6 @@ import numpy as np
 from omega.deploy.motor_model import MotorModel, MotorModelConfig, envelope_limit
 from omega.kin.geometry import DEFAULT_LEG, DEFAULT_TEMPLATE, MOTOR_MAX_RAD, MOTOR_MIN_RAD
 
-OBS_SIZE = 17  # o_t, as HopperEnv.observation_size
-PRIVILEGED_SIZE = 26  # HopperEnv.privileged_size (the policy adapter fills zeros; the actor ignores it)
 ACTION_SIZE = 3
 
 Policy = Callable[[Dict[str, np.ndarray]], np.ndarray]
@@ -234,6 +231,14 @@ class StandInBackend:
 # --------------------------------------------------------------------------------------------
 
 
+def _raw_action(raw) -> np.ndarray:
+    """The policy's raw action as a float64 (3,) array; ValueError for another shape."""
+    raw = np.asarray(raw, dtype=np.float64).reshape(-1)
+    if raw.shape != (ACTION_SIZE,):
+        raise ValueError(f"action must have shape ({ACTION_SIZE},), got {raw.shape}")
+    return raw
+
+
 class TorqueMappingActions:
     """The proposed method: the action is a parallel motor target, a = nominal + scale·raw,
     clipped to the motor range (HopperEnv.motor_targets); o_t carries a."""
@@ -254,10 +259,7 @@ class TorqueMappingActions:
         return self.nominal.copy()
 
     def __call__(self, raw):
-        raw = np.asarray(raw, dtype=np.float64).reshape(-1)
-        if raw.shape != (ACTION_SIZE,):
-            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {raw.shape}")
-        a = np.clip(self.nominal + self.scale * raw, self.q_min, self.q_max)
+        a = np.clip(self.nominal + self.scale * _raw_action(raw), self.q_min, self.q_max)
         return a, a
 
 
@@ -295,10 +297,7 @@ class JointTargetActions:
         return self._a0.copy()
 
     def __call__(self, raw):
-        raw = np.asarray(raw, dtype=np.float64).reshape(-1)
-        if raw.shape != (ACTION_SIZE,):
-            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {raw.shape}")
-        qs = np.clip(self.nominal + self.scale * raw, self.low, self.high)
+        qs = np.clip(self.nominal + self.scale * _raw_action(raw), self.low, self.high)
         a, ok = self._map(qs)
         if bool(ok):
             self._last = np.clip(np.asarray(a, dtype=np.float64), self.q_min, self.q_max)

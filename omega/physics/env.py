@@ -14,10 +14,7 @@ gait period T [s], previous motor targets a_{t−1} (3) [rad].
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -148,8 +145,8 @@ class HopperEnv:
             self.kp_serial, self.kd_serial = cfg.kp * g, cfg.kd * g  # [N·m/rad | N/m], [N·m·s/rad | N·s/m]
             self.serial_scale = jnp.asarray(cfg.serial_action_scale, jnp.float32)
             t = DEFAULT_TEMPLATE
-            self._s_low = jnp.array([t.roll_range[0], t.pitch_range[0], t.length_range[0]])
-            self._s_high = jnp.array([t.roll_range[1], t.pitch_range[1], t.length_range[1]])
+            self.serial_low = jnp.array([t.roll_range[0], t.pitch_range[0], t.length_range[0]])
+            self.serial_high = jnp.array([t.roll_range[1], t.pitch_range[1], t.length_range[1]])
         # the target the low level holds at reset (also the observation's "previous target")
         self._initial_target = self.serial_nominal.astype(jnp.float32) if self.serial_pd else self._nominal_motor
         if self.hfield is not None:
@@ -331,7 +328,7 @@ class HopperEnv:
         if action.shape[-1:] != (ACTION_SIZE,):
             raise ValueError(f"action must have shape ({ACTION_SIZE},) (desired motor offsets), got {action.shape}")
         if self.serial_pd:
-            return jnp.clip(self.serial_nominal + self.serial_scale * action, self._s_low, self._s_high)
+            return jnp.clip(self.serial_nominal + self.serial_scale * action, self.serial_low, self.serial_high)
         a = self._nominal_motor + self.config.action_scale_rad * action
         return jnp.clip(a, self._q_min, self._q_max)
 
@@ -355,21 +352,35 @@ class HopperEnv:
         tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
         return parallel_to_serial_torque(tau_p, pst), tau_p, pst
 
+    def episode_model(self, params: EpisodeParams):
+        """The mjx model with this episode's randomized masses, CoM and friction."""
+        return self.mjx_model.replace(body_mass=params.body_mass, body_ipos=params.body_ipos,
+                                      geom_friction=params.geom_friction)
+
+    def apply_leg_torque_and_step(self, model, data, tau_s):
+        """One physics step with the template leg efforts τ^S [N·m, N·m, N] applied."""
+        data = data.replace(qfrc_applied=jnp.zeros_like(data.qfrc_applied).at[self.index.leg_qvel].set(tau_s))
+        return mjx.step(model, data)
+
+    def failed(self, ex, leg_valid, finite):
+        """The failure criteria: tilt beyond ``max_tilt_rad``, base below ``min_base_height_m``,
+        the leg outside the parallel workspace, or a non-finite state."""
+        rpy = ex["base_rpy"]
+        tilt = jnp.arccos(jnp.clip(jnp.cos(rpy[0]) * jnp.cos(rpy[1]), -1.0, 1.0))
+        return ((tilt > self.config.max_tilt_rad) | (ex["base_height"] < self.config.min_base_height_m)
+                | (~leg_valid) | (~finite))
+
     def physics(self, data, params: EpisodeParams, target, prev_target):
         """Run the PD substeps of one control step. Returns (data, mean |τ^P|² terms, last τ^P,
         all-substeps leg-valid flag)."""
         cfg = self.config
-        m = self.mjx_model.replace(body_mass=params.body_mass, body_ipos=params.body_ipos,
-                                   geom_friction=params.geom_friction)
-        leg_qvel = self.index.leg_qvel
+        m = self.episode_model(params)
 
         def substep(d, i):
             qs, qds = self.serial_state(d.qpos, d.qvel)
             a = jnp.where(i < params.latency, prev_target, target)
             tau_s, tau_p, pst = self.leg_torques(qs, qds, a, params)
-            d = d.replace(qfrc_applied=jnp.zeros_like(d.qfrc_applied).at[leg_qvel].set(tau_s))
-            d = mjx.step(m, d)
-            return d, (tau_p, pst.valid)
+            return self.apply_leg_torque_and_step(m, d, tau_s), (tau_p, pst.valid)
 
         data, (taus, valid) = jax.lax.scan(substep, data, jnp.arange(cfg.n_substeps))
         return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(valid)
@@ -417,8 +428,7 @@ class HopperEnv:
         qp = ex["q_parallel"]
         margin = rw.soft_limit_margin_rad
         limit_violation = jnp.sum(jax.nn.relu(self._q_min + margin - qp) + jax.nn.relu(qp - (self._q_max - margin)))
-        tilt = jnp.arccos(jnp.clip(jnp.cos(rpy[0]) * jnp.cos(rpy[1]), -1.0, 1.0))
-        failure = (tilt > cfg.max_tilt_rad) | (ex["base_height"] < cfg.min_base_height_m) | (~leg_valid) | (~finite)
+        failure = self.failed(ex, leg_valid, finite)
         failure_f = failure.astype(jnp.float32)
         terms = {
             "tracking_lin_vel": jnp.exp(-speed_err2 / rw.tracking_sigma**2),

@@ -64,13 +64,13 @@ def render_frames(model, qpos: np.ndarray, texts: Optional[Sequence[FrameText]] 
         raise ValueError(f"qpos row {bad} is not finite; cut the trajectory before it")
     if texts is not None and len(texts) != len(qpos):
         raise ValueError(f"{len(texts)} texts for {len(qpos)} frames")
-    why = gl_available()
-    if why:
-        raise RuntimeError(why)
     width, height = size
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
-    renderer = mujoco.Renderer(model, height, width)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as e:  # noqa: BLE001 - no usable GL backend: say which and how to get one
+        raise RuntimeError(gl_available() or f"mujoco.Renderer failed: {e}") from e
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
