@@ -3,6 +3,7 @@ MuJoCo model as the stand-in robot, in 2D mode (planar base) on flat ground.
 
     python -m experiments.transfer --policy runs/ablation [--out runs/transfer]
     python -m experiments.transfer --policy runs/ablation --train-joint-target   # also trains row 2
+    python -m experiments.transfer --train-joint-target --train-parallel-sim --train-only --preset paper  # rows 2, 3 on a GPU
 
 Rows:
 1. **Torque mapping (proposed)**: the policy trained on the serial template with the torque map
@@ -18,11 +19,13 @@ Rows:
    empirically (a grid, best survival then speed error). Needs --joint-target-policy DIR or
    --train-joint-target (trains one with the --preset budget into OUT/joint_target/); without
    either the row is reported as not run.
-3. **Parallel simulation**: training directly on the closed chain in MJX. Not trained here; the
-   evidence whether MJX simulates the 3-RSR leg stably enough: the measurements of
-   docs/parallel_model.md and a short MJX check (random PD targets on the free-pitch 2D model
-   at the template's training step 5 ms and at 2 ms: closure error, foot vs FK, NaN, cost per
-   control step vs the template).
+3. **Parallel simulation**: a policy trained directly on the closed chain in MJX
+   (:class:`omega.physics.closed_chain_env.ClosedChainEnv`: same task, motor PD at 500 Hz on a
+   2 ms step, no conversion), deployed as is like row 1. Needs --parallel-sim-policy DIR or
+   --train-parallel-sim (trains into OUT/parallel_sim/); without either the row reports only the
+   evidence. Either way a short MJX check is run (random PD targets on the free-pitch 2D model at
+   the template's training step 5 ms and at 2 ms: closure error, foot vs FK, NaN, cost per
+   control step vs the template) next to the measurements of docs/parallel_model.md.
 
 Outputs in --out: transfer.json, transfer.csv, summary.md, torque_traces.png,
 torque_similarity.png, speed_traces.png, traces.npz.
@@ -86,29 +89,42 @@ def joint_target_actions(env: HopperEnv) -> JointTargetActions:
                               np.asarray(env.serial_low), np.asarray(env.serial_high))
 
 
-def train_joint_target(out_dir: Path, preset_name: str, overrides: dict | None = None,
-                       time_budget_s: float | None = None) -> Path:
-    """Train one joint-target policy (proposed variant, seed 0) with the preset's budget (and
-    ``overrides`` of num_envs / num_chunks / iterations_per_chunk), within ``time_budget_s``
-    seconds if given; resumes from OUT/joint_target."""
+ROW_POLICIES = ("joint_target", "parallel_sim")  # the rows that train their own policy
+
+
+def parallel_sim_env(config: EnvConfig = EnvConfig()):
+    """Row 3's training env: the same task on the closed chain in MJX, motor PD at the robot's
+    500 Hz, no conversion (:class:`omega.physics.closed_chain_env.ClosedChainEnv`)."""
+    from omega.physics.closed_chain_env import ClosedChainEnv, closed_chain_config
+
+    return ClosedChainEnv(closed_chain_config(config))
+
+
+def train_row_policy(kind: str, out_dir: Path, preset_name: str, overrides: dict | None = None,
+                     time_budget_s: float | None = None) -> Path:
+    """Train row ``kind``'s policy ("joint_target": template + serial PD; "parallel_sim": the
+    closed chain) as the proposed variant, seed 0, with the preset's budget (and ``overrides`` of
+    num_envs / num_chunks / iterations_per_chunk), within ``time_budget_s`` seconds if given;
+    resumes from OUT/<kind>/train. Returns that folder (holding policies.npz)."""
     from omega.agents.runner import run_training
     from omega.agents.train import make_trainer
     from omega.agents.variants import variant_array
+    from omega.api import POLICIES_FILE, save_policies
     from omega.physics.terrain import TerrainConfig
     from experiments.common import ALL_TERRAINS, run_key, train_config
 
+    if kind not in ROW_POLICIES:
+        raise ValueError(f"kind must be one of {ROW_POLICIES}, got {kind!r}")
     preset = {**PRESETS[preset_name], **{k: v for k, v in (overrides or {}).items() if v is not None}}
     terrain = ALL_TERRAINS if preset["terrain"] == "mixed" else TerrainConfig()
-    env = joint_target_env(EnvConfig(terrain=terrain))
+    env = (joint_target_env if kind == "joint_target" else parallel_sim_env)(EnvConfig(terrain=terrain))
     trainer = make_trainer(train_config(preset), env)
     state = jax.jit(trainer.init)(run_key("proposed", 0), variant_array("proposed"))
-    run_dir = out_dir / "joint_target" / "train"
-    print(f"[transfer] training the joint-target policy ({preset_name} preset: {preset['num_envs']} envs, "
+    run_dir = out_dir / kind / "train"
+    print(f"[transfer] training the {kind} policy ({preset_name} preset: {preset['num_envs']} envs, "
           f"{preset['num_chunks']} x {preset['iterations_per_chunk']} iterations) into {run_dir}", flush=True)
     state, _ = run_training(jax.jit(trainer.train_chunk), state, preset["num_chunks"], str(run_dir),
                             print_fn=lambda s: print(s, flush=True), time_budget_s=time_budget_s)
-    from omega.api import POLICIES_FILE, save_policies
-
     save_policies(run_dir / POLICIES_FILE, state)
     return run_dir
 
@@ -465,16 +481,23 @@ def main(argv=None):
     p.add_argument("--iterations-per-chunk", type=int, default=None, help="--train-joint-target: PPO iterations per chunk")
     p.add_argument("--train-minutes", type=float, default=None, help="--train-joint-target: wall-clock budget [min] (resumable)")
     p.add_argument("--train-only", action="store_true", help="--train-joint-target: stop after training")
+    p.add_argument("--parallel-sim-policy", default=None, help="folder of a policy trained on the closed chain in MJX (row 3)")
+    p.add_argument("--train-parallel-sim", action="store_true", help="train row 3's policy on the closed chain in MJX with the --preset budget")
     p.add_argument("--skip-parallel-check", action="store_true", help="row 3: only the documented measurements, no MJX check")
     a = p.parse_args(argv)
     enable_compilation_cache()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     budget = time_budget_s(a)
+    sizes = dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk)
+    to_train = [k for k, flag in (("joint_target", a.train_joint_target), ("parallel_sim", a.train_parallel_sim)) if flag]
     if a.train_only:
-        if not a.train_joint_target:
-            raise SystemExit("--train-only needs --train-joint-target")
-        train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk), budget)
+        if not to_train:
+            raise SystemExit("--train-only needs --train-joint-target and/or --train-parallel-sim")
+        t0 = time.perf_counter()
+        for i, kind in enumerate(to_train):  # the budget is shared: each gets its share of what is left
+            left = None if budget is None else (budget - (time.perf_counter() - t0)) / (len(to_train) - i)
+            train_row_policy(kind, out, a.preset, sizes, left)
         return
     if a.policy is None:
         raise SystemExit("--policy DIR is required (a trained torque-mapping policy, e.g. an ablation output folder)")
@@ -521,8 +544,7 @@ def main(argv=None):
     # ---- row 2: joint-target mapping
     jt_dir = Path(a.joint_target_policy) if a.joint_target_policy else None
     if jt_dir is None and a.train_joint_target:
-        jt_dir = train_joint_target(out, a.preset, dict(num_envs=a.envs, num_chunks=a.chunks, iterations_per_chunk=a.iterations_per_chunk),
-                                    budget)
+        jt_dir = train_row_policy("joint_target", out, a.preset, sizes, budget)
     if jt_dir is None and (out / "joint_target" / "train").is_dir():
         jt_dir = out / "joint_target" / "train"
     sim_jt = real_jt = sims_jt = None
@@ -568,15 +590,40 @@ def main(argv=None):
 
     # ---- row 3: parallel simulation
     check = None if a.skip_parallel_check else parallel_sim_check()
-    result["parallel_simulation"] = {"status": "not trained (evidence only)", "documented": DOC_EVIDENCE, "mjx_check": check}
-    note3 = "not trained; see parallel_simulation in transfer.json"
+    note3 = "see parallel_simulation.mjx_check in transfer.json"
     if check:
         c5, c2 = check["closed_chain_dt_5ms"], check["closed_chain_dt_2ms"]
         note3 = (f"MJX, random PD targets, 2 s: closure error p95/max {c5['closure_error_mm']['p95']:.1f}/{c5['closure_error_mm']['max']:.1f} mm "
                  f"at 5 ms (finite {c5['finite']}), {c2['closure_error_mm']['p95']:.1f}/{c2['closure_error_mm']['max']:.1f} mm at 2 ms "
                  f"(finite {c2['finite']}); foot vs FK^P max {c5['foot_vs_fk_mm']['max']:.1f} / {c2['foot_vs_fk_mm']['max']:.1f} mm; "
                  f"physics cost per control step {check['cost_ratio_closed_chain_2ms_vs_template']:.1f}x the template's")
-    rows.append(_row("parallel_simulation", "not trained", "MJX closed chain", notes=note3))
+    ps_dir = Path(a.parallel_sim_policy) if a.parallel_sim_policy else None
+    if ps_dir is None and a.train_parallel_sim:
+        ps_dir = train_row_policy("parallel_sim", out, a.preset, sizes, budget)
+    if ps_dir is None and (out / "parallel_sim" / "train").is_dir():
+        ps_dir = out / "parallel_sim" / "train"
+    result["parallel_simulation"] = {"documented": DOC_EVIDENCE, "mjx_check": check}
+    if ps_dir is None:
+        result["parallel_simulation"]["status"] = "not trained (evidence only)"
+        rows.append(_row("parallel_simulation", "not trained", "MJX closed chain",
+                         notes=f"no policy: pass --parallel-sim-policy DIR or --train-parallel-sim; {note3}"))
+    else:
+        try:
+            pol_ps = load_checkpoint_policy(ps_dir)
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            raise SystemExit(f"[transfer] parallel-simulation policy {ps_dir}: {e}")
+        env_ps = parallel_sim_env(sim_env_config(a.seconds))
+        sim_ps = run_training_sim(env_ps, pol_ps, a.seconds, command, period)
+        m_sim_ps = episode_metrics(sim_ps, command)
+        ps_map = lambda: TorqueMappingActions.from_env_config(env_ps.config)  # noqa: E731  (same motor-target action)
+        _, per_ps, agg_ps = stand_in_trials(pol_ps, a.seconds, command, period, n, sim_ps, action_map_fn=ps_map)
+        result["parallel_simulation"].update(status="ran", policy=pol_ps.info, training_sim=m_sim_ps,
+                                             stand_in={"mean_std": agg_ps, "trials": per_ps})
+        rows.append(_row("parallel_simulation", "ran", "training sim (closed chain in MJX, motor PD 500 Hz, nominal)", 20.0, 0.5,
+                         single=m_sim_ps, notes=note3))
+        rows.append(_row("parallel_simulation", "ran", "stand-in (closed chain, loop 500 Hz, motor model)", 20.0, 0.5, agg=agg_ps, trials=n))
+        print(f"[transfer] parallel simulation: sim survival {m_sim_ps['survival_time_s']:.2f} s; stand-in "
+              f"{agg_ps['survival_time_s'][0]:.2f} ± {agg_ps['survival_time_s'][1]:.2f} s, speed error {agg_ps['speed_error'][0]:.3f}", flush=True)
 
     # ---- outputs
     result["total_seconds"] = time.perf_counter() - t_start
@@ -608,7 +655,7 @@ def main(argv=None):
               + ", ".join(_fmt(x, "{:.2f}") for x in s["correlation"]) + "; RMS difference [N·m] "
               + ", ".join(_fmt(x, "{:.2f}") for x in s["rms_diff_nm"]) + " (RMS of the simulated torque "
               + ", ".join(_fmt(x, "{:.2f}") for x in s["rms_sim_nm"]) + ").",
-              "", f"Parallel simulation: {DOC_EVIDENCE}", "",
+              "", f"Parallel simulation, evidence on the MJX model: {DOC_EVIDENCE}", "",
               f"Policy: {pol.info['path']} (iteration {pol.info['iteration']}). Wall time {result['total_seconds'] / 60:.1f} min.", "",
               *[f"![{f.stem}]({f.name})" for f in figs]]
     (out / "summary.md").write_text("\n".join(lines) + "\n")

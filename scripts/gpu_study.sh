@@ -9,6 +9,7 @@
 #             Size: ABL_ARGS (default "--seeds 3 --envs 2048", the 2026-12-14 runs; the full
 #             preset is "" and needs ~15 min of training).
 #   jt        train the joint-target policy of experiments.transfer until the deadline.
+#   ps        train row 3's policy on the closed chain in MJX (experiments.transfer) until the deadline.
 #   bench     experiments.benchmark (env, rollout, train with a jax.profiler trace) and brax's PPO.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
@@ -42,6 +43,12 @@ case "$PHASE" in
     python -m experiments.transfer --train-joint-target --train-only --preset paper --envs 2048 --chunks 40 \
       --out runs/transfer --train-minutes "$MIN" 2>&1 | quiet | tee runs/transfer_jt.log
     pack results_jt runs/transfer runs/transfer_jt.log ;;
+  ps)
+    MIN=$(python -c "print(max(1.0, ($(left) - 40) / 60))")
+    log "parallel-simulation (closed chain) policy for $MIN min"
+    python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
+      --out runs/transfer --train-minutes "$MIN" 2>&1 | quiet | tee runs/transfer_ps.log
+    pack results_ps runs/transfer runs/transfer_ps.log ;;
   bench)
     log "benchmark"
     timeout $(( $(left) - 200 )) python -m experiments.benchmark --only env,rollout,train --env-batch 4096,16384,65536 \
@@ -49,6 +56,6 @@ case "$PHASE" in
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log runs/profile ;;
-  *) echo "unknown phase $PHASE (ablation | jt | bench)"; exit 2 ;;
+  *) echo "unknown phase $PHASE (ablation | jt | ps | bench)"; exit 2 ;;
 esac
 log "done"

@@ -198,7 +198,7 @@ class HopperEnv:
         base = self.index.base_body
         mass_scale = _uniform(ks[0], rz.base_mass_scale)
         mass = mass.at[base].multiply(mass_scale)
-        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], rz.link_mass_scale, (3,)))
+        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], rz.link_mass_scale, (len(self._link_bodies),)))
         ipos = m.body_ipos.at[base].add(_uniform(ks[2], rz.com_offset_m, (3,)))
         fr = _uniform(ks[3], rz.friction)
         friction = m.geom_friction.at[self.index.foot_geom, 0].set(fr)
@@ -241,9 +241,7 @@ class HopperEnv:
         roll = jax.random.uniform(kp[0], (), minval=-tilt, maxval=tilt)
         pitch = jax.random.uniform(kp[1], (), minval=-tilt, maxval=tilt)
         yaw = jax.random.uniform(kp[2], (), minval=-math.pi, maxval=math.pi)
-        foot = fk(self._nominal_motor, params.leg)
-        qs = serial_ik(foot)
-        depth = -foot[2]
+        depth = -fk(self._nominal_motor, params.leg)[2]
         z = params.origin[2] + depth + rb.FOOT_RADIUS_M + cfg.init_height_m
         qpos = self._data0.qpos
         idx = self.index
@@ -252,7 +250,7 @@ class HopperEnv:
         else:
             qpos = qpos.at[idx.base_qpos[:3]].set(jnp.stack([params.origin[0], params.origin[1], z]))
             qpos = qpos.at[idx.base_qpos[3:7]].set(_rpy_to_quat(roll, pitch, yaw))
-        qpos = qpos.at[idx.leg_qpos].set(qs - jnp.array([0.0, 0.0, NOMINAL_LENGTH_M]))
+        qpos = self._set_leg_qpos(qpos, params)
         data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
         prev_target = self._initial_target
         zeros3 = jnp.zeros(3)
@@ -268,6 +266,21 @@ class HopperEnv:
             step_count=jnp.int32(0), prev_target=prev_target, history=history, rng=k_next,
         )
 
+    def _set_leg_qpos(self, qpos, params: EpisodeParams):
+        """``qpos`` with the leg at the nominal motor pose (the template joints from IK)."""
+        qs = serial_ik(fk(self._nominal_motor, params.leg))
+        return qpos.at[self.index.leg_qpos].set(qs - jnp.array([0.0, 0.0, NOMINAL_LENGTH_M]))
+
+    def leg_readout(self, data, params: EpisodeParams):
+        """What the leg's state says: motor angles q^P (3) [rad], the foot in the leg frame (3) [m],
+        the template joints q^S (3) and a validity flag. On the template, q^S is simulated and
+        q^P = IK^P(FK^S(q^S)) (valid: inside the parallel workspace and the motor range)."""
+        qs, _ = self.serial_state(data.qpos, data.qvel)
+        foot_leg = serial_fk(qs)
+        # Motor angles only: no Jacobians, no PD (the observation needs neither).
+        q_par, in_ws, in_rng = solve_ik(foot_leg, params.leg)
+        return q_par, foot_leg, qs, jnp.all(in_ws & in_rng)
+
     def _obs_dict(self, obs_t, history, priv, target):
         return {
             "state": obs_t,
@@ -282,11 +295,7 @@ class HopperEnv:
         pos, quat, lin_w, ang_b = self.base_pose(data.qpos, data.qvel)
         rot = _quat_to_mat(quat)
         rpy = _quat_to_rpy(quat)
-        qs, qds = self.serial_state(data.qpos, data.qvel)
-        foot_leg = serial_fk(qs)
-        # Motor angles only: no Jacobians, no PD (the observation needs neither).
-        q_par, in_ws, in_rng = solve_ik(foot_leg, params.leg)
-        leg_valid = jnp.all(in_ws & in_rng)
+        q_par, foot_leg, qs, leg_valid = self.leg_readout(data, params)
         cy, sy = jnp.cos(rpy[2]), jnp.sin(rpy[2])
         yaw_rot = jnp.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → yaw frame
         lin_yaw = yaw_rot @ lin_w
