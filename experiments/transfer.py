@@ -549,8 +549,8 @@ def main(argv=None):
         jt_dir = out / "joint_target" / "train"
     sim_jt = real_jt = sims_jt = None
     if jt_dir is None:
-        why = ("no joint-target checkpoint: pass --joint-target-policy DIR or --train-joint-target. HopperEnv has only the "
-               "serial-space PD variant is EnvConfig(low_level='serial_pd').")
+        why = ("no joint-target policy: pass --joint-target-policy DIR or --train-joint-target (trains HopperEnv with "
+               "EnvConfig(low_level='serial_pd')).")
         result["joint_target"] = {"status": "not run", "reason": why}
         rows.append(_row("joint_target", "not run", "—", notes=why))
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
