@@ -10,6 +10,10 @@
 #             preset is "" and needs ~15 min of training).
 #   jt        train the joint-target policy of experiments.transfer until the deadline.
 #   ps        train row 3's policy on the closed chain in MJX (experiments.transfer) until the deadline.
+#   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
+#             with COMBO_ABL_ARGS (default "--variants proposed --seeds 2 --envs 2048") and the
+#             ps training, both until the deadline (the ablation keeps EVAL_RESERVE for its
+#             evaluation). For a session with time for one call only.
 #   bench     experiments.benchmark (env, rollout, train with a jax.profiler trace) and brax's PPO.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
@@ -49,6 +53,19 @@ case "$PHASE" in
     python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
       --out runs/transfer --train-minutes "$MIN" 2>&1 | quiet | tee runs/transfer_ps.log
     pack results_ps runs/transfer runs/transfer_ps.log ;;
+  combo)
+    MIN_A=$(python -c "print(max(1.0, ($(left) - ${EVAL_RESERVE:-120}) / 60))")
+    MIN_B=$(python -c "print(max(1.0, ($(left) - 45) / 60))")
+    log "combo: ablation (${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048}) for $MIN_A min + eval, ps for $MIN_B min"
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
+    ( python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
+        --out runs/ablation_paper --train-minutes "$MIN_A" 2>&1 | quiet > runs/ablation_paper.log
+      python -m experiments.plot_training runs/ablation_paper --seeds 2 2>&1 | quiet >> runs/ablation_paper.log ) &
+    python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
+      --out runs/transfer --train-minutes "$MIN_B" 2>&1 | quiet > runs/transfer_ps.log &
+    wait
+    tail -n 25 runs/ablation_paper.log; tail -n 6 runs/transfer_ps.log
+    pack results_combo runs/ablation_paper runs/ablation_paper.log runs/transfer runs/transfer_ps.log ;;
   bench)
     log "benchmark"
     timeout $(( $(left) - 200 )) python -m experiments.benchmark --only env,rollout,train --env-batch 4096,16384,65536 \
@@ -56,6 +73,6 @@ case "$PHASE" in
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log runs/profile ;;
-  *) echo "unknown phase $PHASE (ablation | jt | ps | bench)"; exit 2 ;;
+  *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench)"; exit 2 ;;
 esac
 log "done"
