@@ -66,13 +66,21 @@ def bench_kin(batches):
     return rows
 
 
-def bench_env(batches, steps: int = 20):
+def bench_env(batches, steps: int = 20, closed_chain: bool = False):
+    """Raw ``mjx.step`` (× the substeps of one control step) and the env step at each batch size,
+    for HopperEnv (the serial template) or, with ``closed_chain``, ClosedChainEnv (row 3 of the
+    transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps)."""
     from mujoco import mjx
 
     from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
 
-    env = HopperEnv(EnvConfig())
+    if closed_chain:
+        from omega.physics.closed_chain_env import ClosedChainEnv, closed_chain_config
+
+        env, tag = ClosedChainEnv(closed_chain_config(EnvConfig())), "closed chain: "
+    else:
+        env, tag = HopperEnv(EnvConfig()), ""
     nsub = env.config.n_substeps
     rows = []
     for n in batches:
@@ -97,8 +105,8 @@ def bench_env(batches, steps: int = 20):
         c_env, t_env = _timeit(env_j, state, repeats=3)
         raw_sps = n * steps / t_raw  # control steps (nsub substeps each) per second
         env_sps = n * steps / t_env
-        rows.append({"layer": "mjx.step (x%d substeps)" % nsub, "batch": n, "compile_s": c_raw, "steps_per_s": raw_sps, "ratio": 1.0})
-        rows.append({"layer": "env.step", "batch": n, "compile_s": c_env, "steps_per_s": env_sps, "ratio": env_sps / raw_sps,
+        rows.append({"layer": tag + "mjx.step (x%d substeps)" % nsub, "batch": n, "compile_s": c_raw, "steps_per_s": raw_sps, "ratio": 1.0})
+        rows.append({"layer": tag + "env.step", "batch": n, "compile_s": c_env, "steps_per_s": env_sps, "ratio": env_sps / raw_sps,
                      "peak_mem_mb": _peak_memory_mb()})
     return rows
 
@@ -133,7 +141,9 @@ def bench_rollout(num_envs: int, iterations: int):
              "peak_mem_mb": _peak_memory_mb()}]
 
 
-def bench_train(num_envs: int, sweep: int, iterations: int, profile_dir: str | None = None):
+def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | None = None):
+    """One timed chunk of ``iterations`` fused training iterations, ``runs`` runs vmapped (1: a
+    single run, traced with jax.profiler into ``profile_dir`` if given)."""
     from omega.agents.config import TrainConfig
     from omega.agents.train import make_trainer
     from omega.physics.config import EnvConfig
@@ -145,7 +155,7 @@ def bench_train(num_envs: int, sweep: int, iterations: int, profile_dir: str | N
     trainer = make_trainer(cfg, env)
     rows = []
 
-    for runs in sorted({1, sweep}):
+    for runs in (runs,):
         if runs > 1 and jax.default_backend() == "cpu":
             print(f"[benchmark] skipping the {runs}-run vmapped sweep on the CPU: nested batched LAPACK inside MJX "
                   f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
@@ -174,7 +184,7 @@ def bench_train(num_envs: int, sweep: int, iterations: int, profile_dir: str | N
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", default="kin,env,train", help="comma list of sections: kin, env, rollout, train")
+    p.add_argument("--only", default="kin,env,train", help="comma list of sections: kin, env, closed_chain, rollout, train")
     p.add_argument("--kin-batch", default="1,65536", help="kinematics batch sizes")
     p.add_argument("--env-batch", default="256", help="environment batch sizes")
     p.add_argument("--train-envs", type=int, default=256, help="environments per training run")
@@ -185,38 +195,50 @@ def main(argv=None):
     a = p.parse_args(argv)
     enable_compilation_cache()
     only = set(a.only.split(","))
+    unknown = only - {"kin", "env", "closed_chain", "rollout", "train"}
+    if unknown:
+        raise SystemExit(f"--only: unknown section(s) {sorted(unknown)}")
+    try:
+        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True, stderr=subprocess.DEVNULL).strip()
+    except Exception:
+        commit = "unknown"
+    meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+            "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node()}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"# {meta}")
+    print(f"{'layer':48s} {'batch':>7s} {'compile s':>9s} {'steps/s':>12s} {'ratio':>6s} {'call us':>10s} {'mem MB':>8s}", flush=True)
     rows = []
+
+    def add(new_rows):  # print each row when measured and rewrite the JSON: a cut-off run keeps what it had
+        for r in new_rows:
+            print(f"{r['layer']:48s} {r['batch']:7d} {r.get('compile_s', float('nan')):9.2f} {r.get('steps_per_s', float('nan')):12.0f} "
+                  f"{r.get('ratio', float('nan')):6.2f} {r.get('call_us', float('nan')):10.1f} {r.get('peak_mem_mb', float('nan')):8.0f}",
+                  flush=True)
+        rows.extend(new_rows)
+        out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+
+    batches = [int(b) for b in a.env_batch.split(",")]
     if "kin" in only:
-        rows += bench_kin([int(b) for b in a.kin_batch.split(",")])
+        add(bench_kin([int(b) for b in a.kin_batch.split(",")]))
     if "env" in only:
-        rows += bench_env([int(b) for b in a.env_batch.split(",")])
+        add(bench_env(batches))
     raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
     if "rollout" in only:
         ro = bench_rollout(a.train_envs, a.train_iterations)
         for r in ro:
             if a.train_envs in raw:
                 r["ratio"] = r["steps_per_s"] / raw[a.train_envs]
-        rows += ro
+        add(ro)
     if "train" in only:
-        tr = bench_train(a.train_envs, a.sweep, a.train_iterations, a.profile)
-        for r in tr:
-            if a.train_envs in raw:
-                r["ratio"] = r["steps_per_s"] / raw[a.train_envs] / (r["batch"] // a.train_envs)
-        rows += tr
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
-    except Exception:
-        commit = "unknown"
-    meta = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
-            "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node()}
-    print(f"# {meta}")
-    print(f"{'layer':34s} {'batch':>7s} {'compile s':>9s} {'steps/s':>12s} {'ratio':>6s} {'call us':>10s} {'mem MB':>8s}")
-    for r in rows:
-        print(f"{r['layer']:34s} {r['batch']:7d} {r.get('compile_s', float('nan')):9.2f} {r.get('steps_per_s', float('nan')):12.0f} "
-              f"{r.get('ratio', float('nan')):6.2f} {r.get('call_us', float('nan')):10.1f} {r.get('peak_mem_mb', float('nan')):8.0f}")
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+        for runs in sorted({1, a.sweep}):
+            tr = bench_train(a.train_envs, runs, a.train_iterations, a.profile)
+            for r in tr:
+                if a.train_envs in raw:
+                    r["ratio"] = r["steps_per_s"] / raw[a.train_envs] / (r["batch"] // a.train_envs)
+            add(tr)
+    if "closed_chain" in only:
+        add(bench_env(batches, closed_chain=True))
     print(f"wrote {out}")
 
 
