@@ -464,6 +464,25 @@ def _pm(r, k, f):
 # --------------------------------------------------------------------------------------------
 
 
+def _load_policy(label: str, path) -> object:
+    """load_checkpoint_policy with a clear exit for a missing or wrong policy."""
+    try:
+        return load_checkpoint_policy(path)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"[transfer] {label} {path}: {e}")
+
+
+def _row_policy_dir(kind: str, given, train: bool, out: Path, preset: str, sizes: dict, budget) -> Path | None:
+    """Row ``kind``'s policy folder: the one given, else a fresh training (``train``), else an
+    earlier training in OUT/<kind>/train; None if there is none."""
+    if given:
+        return Path(given)
+    if train:
+        return train_row_policy(kind, out, preset, sizes, budget)
+    d = out / kind / "train"
+    return d if d.is_dir() else None
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=None, help="folder of a trained torque-mapping policy (ablation output, uses proposed seed 0); "
@@ -510,10 +529,7 @@ def main(argv=None):
     rows = []
 
     # ---- row 1: torque mapping
-    try:
-        pol = load_checkpoint_policy(a.policy)
-    except (FileNotFoundError, KeyError, ValueError) as e:
-        raise SystemExit(f"[transfer] --policy {a.policy}: {e}")
+    pol = _load_policy("--policy", a.policy)
     print(f"[transfer] torque-mapping policy: {pol.info['path']} run {pol.info['run_index']} (iteration {pol.info['iteration']})", flush=True)
     env = HopperEnv(sim_env_config(a.seconds))
     tm_map = lambda: TorqueMappingActions.from_env_config(env.config)  # noqa: E731
@@ -542,11 +558,7 @@ def main(argv=None):
           f"{agg['torque_corr_after_1_2s'][0]:.2f}, whole {agg['torque_corr_whole'][0]:.2f}", flush=True)
 
     # ---- row 2: joint-target mapping
-    jt_dir = Path(a.joint_target_policy) if a.joint_target_policy else None
-    if jt_dir is None and a.train_joint_target:
-        jt_dir = train_row_policy("joint_target", out, a.preset, sizes, budget)
-    if jt_dir is None and (out / "joint_target" / "train").is_dir():
-        jt_dir = out / "joint_target" / "train"
+    jt_dir = _row_policy_dir("joint_target", a.joint_target_policy, a.train_joint_target, out, a.preset, sizes, budget)
     sim_jt = real_jt = sims_jt = None
     if jt_dir is None:
         why = ("no joint-target policy: pass --joint-target-policy DIR or --train-joint-target (trains HopperEnv with "
@@ -555,10 +567,7 @@ def main(argv=None):
         rows.append(_row("joint_target", "not run", "—", notes=why))
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
     else:
-        try:
-            pol_jt = load_checkpoint_policy(jt_dir)
-        except (FileNotFoundError, KeyError, ValueError) as e:
-            raise SystemExit(f"[transfer] joint-target policy {jt_dir}: {e}")
+        pol_jt = _load_policy("joint-target policy", jt_dir)
         env_jt = joint_target_env(sim_env_config(a.seconds))
         sim_jt = run_training_sim(env_jt, pol_jt, a.seconds, command, period)
         m_sim_jt = episode_metrics(sim_jt, command)
@@ -597,21 +606,14 @@ def main(argv=None):
                  f"at 5 ms (finite {c5['finite']}), {c2['closure_error_mm']['p95']:.1f}/{c2['closure_error_mm']['max']:.1f} mm at 2 ms "
                  f"(finite {c2['finite']}); foot vs FK^P max {c5['foot_vs_fk_mm']['max']:.1f} / {c2['foot_vs_fk_mm']['max']:.1f} mm; "
                  f"physics cost per control step {check['cost_ratio_closed_chain_2ms_vs_template']:.1f}x the template's")
-    ps_dir = Path(a.parallel_sim_policy) if a.parallel_sim_policy else None
-    if ps_dir is None and a.train_parallel_sim:
-        ps_dir = train_row_policy("parallel_sim", out, a.preset, sizes, budget)
-    if ps_dir is None and (out / "parallel_sim" / "train").is_dir():
-        ps_dir = out / "parallel_sim" / "train"
+    ps_dir = _row_policy_dir("parallel_sim", a.parallel_sim_policy, a.train_parallel_sim, out, a.preset, sizes, budget)
     result["parallel_simulation"] = {"documented": DOC_EVIDENCE, "mjx_check": check}
     if ps_dir is None:
         result["parallel_simulation"]["status"] = "not trained (evidence only)"
         rows.append(_row("parallel_simulation", "not trained", "MJX closed chain",
                          notes=f"no policy: pass --parallel-sim-policy DIR or --train-parallel-sim; {note3}"))
     else:
-        try:
-            pol_ps = load_checkpoint_policy(ps_dir)
-        except (FileNotFoundError, KeyError, ValueError) as e:
-            raise SystemExit(f"[transfer] parallel-simulation policy {ps_dir}: {e}")
+        pol_ps = _load_policy("parallel-simulation policy", ps_dir)
         env_ps = parallel_sim_env(sim_env_config(a.seconds))
         sim_ps = run_training_sim(env_ps, pol_ps, a.seconds, command, period)
         m_sim_ps = episode_metrics(sim_ps, command)
