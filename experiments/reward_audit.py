@@ -1,6 +1,7 @@
 """Reward audit: what the training reward pays, term by term, for gaits we can write down.
 
     python -m experiments.reward_audit [--policy RUN] [--preset paper] [--out runs/reward_audit]
+    python -m experiments.reward_audit --policy RUN --env rewards.weights.swing_no_contact=3   # another reward
 
 Does a real hop on the commanded schedule earn more than what a policy learned? Rolls out, in the
 training env in its 2D mode (flat, nominal parameters, no pushes, no noise; command 0, period T):
@@ -35,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from omega.evaluation import FLIGHT_CLEARANCE_M  # noqa: E402
-from omega.physics.config import EnvConfig, NoiseConfig, PushConfig, RandomizationConfig  # noqa: E402
+from omega.physics.config import EnvConfig, NoiseConfig, PushConfig, RandomizationConfig, override  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
 from experiments.common import write_json  # noqa: E402
 
@@ -48,11 +49,14 @@ SHIFTS = tuple(2.0 * math.pi * k / 8 for k in range(8))
 PHASE_COS, PHASE_SIN = 9, 10  # indices of cos φ, sin φ in o_t (omega.physics.env)
 
 
-def audit_env(seconds: float = SECONDS) -> HopperEnv:
-    """The training env, 2D, flat, nominal parameters (foot friction 1.0), no pushes, no noise."""
+def audit_env(seconds: float = SECONDS, assignments=()) -> HopperEnv:
+    """The training env, 2D, flat, nominal parameters (foot friction 1.0), no pushes, no noise,
+    with ``assignments`` ("NAME=VALUE", :func:`omega.physics.config.override`) applied, e.g.
+    other reward weights to audit before training with them."""
     rz = dataclasses.replace(RandomizationConfig.off(), friction=(1.0, 1.0), obs_noise_scale=(0.0, 0.0))
-    return HopperEnv(EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0,
-                               noise=NoiseConfig(), episode_length_s=seconds + 1.0))
+    cfg = EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0,
+                    noise=NoiseConfig(), episode_length_s=seconds + 1.0)
+    return HopperEnv(override(cfg, assignments))
 
 
 def make_rollout(env: HopperEnv, steps: int, action_fn, record: bool = False):
@@ -145,11 +149,16 @@ def main(argv=None):
     p.add_argument("--preset", default="paper", help="preset the policy was trained with (network sizes)")
     p.add_argument("--seconds", type=float, default=SECONDS, help="episode length [s]")
     p.add_argument("--out", default="runs/reward_audit", help="output folder")
+    p.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one EnvConfig setting (repeatable), e.g. rewards.weights.swing_no_contact=3: audit a reward before training with it")
     a = p.parse_args(argv)
     enable_compilation_cache()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = audit_env(a.seconds)
+    try:
+        env = audit_env(a.seconds, a.env)
+    except ValueError as e:
+        raise SystemExit(f"[reward_audit] --env: {e}")
     steps = int(round(a.seconds * env.config.policy_hz))
     key = jax.random.PRNGKey(0)
 
@@ -180,7 +189,8 @@ def main(argv=None):
         r = jax.device_get(jax.jit(run_p)(key, jnp.zeros(1)))
         picked.append(_row("policy", r))
 
-    write_json(out / "reward_audit.json", {"period_s": PERIOD_S, "seconds": a.seconds, "picked": picked, "grid": rows_all})
+    write_json(out / "reward_audit.json", {"period_s": PERIOD_S, "seconds": a.seconds, "env_overrides": a.env,
+                                           "weights": dict(env.config.rewards.weights), "picked": picked, "grid": rows_all})
     keys = list(rows_all[0].keys())
     with open(out / "reward_audit.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys + [k for k in picked[-1] if k not in keys])
