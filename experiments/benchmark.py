@@ -150,36 +150,32 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     from omega.physics.env import HopperEnv
     from experiments.common import init_sweep
 
+    if runs > 1 and jax.default_backend() == "cpu":
+        print(f"[benchmark] skipping the {runs}-run vmapped sweep on the CPU: nested batched LAPACK inside MJX "
+              f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
+        return []
     env = HopperEnv(EnvConfig())
     cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
     trainer = make_trainer(cfg, env)
-    rows = []
-
-    for runs in (runs,):
-        if runs > 1 and jax.default_backend() == "cpu":
-            print(f"[benchmark] skipping the {runs}-run vmapped sweep on the CPU: nested batched LAPACK inside MJX "
-                  f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
-            continue
-        names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
-        state = init_sweep(trainer, [(v, i) for i, v in enumerate(names)])
-        chunk = jax.jit(jax.vmap(trainer.train_chunk))
-        t0 = time.perf_counter()
-        state, _ = chunk(state)
-        jax.block_until_ready(state)
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if profile_dir and runs == 1:  # a jax.profiler trace of one steady-state chunk (TensorBoard / Perfetto)
-            with jax.profiler.trace(profile_dir):
-                state, _ = chunk(state)
-                jax.block_until_ready(state)
-        else:
+    names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
+    state = init_sweep(trainer, [(v, i) for i, v in enumerate(names)])
+    chunk = jax.jit(jax.vmap(trainer.train_chunk))
+    t0 = time.perf_counter()
+    state, _ = chunk(state)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if profile_dir and runs == 1:  # a jax.profiler trace of one steady-state chunk (TensorBoard / Perfetto)
+        with jax.profiler.trace(profile_dir):
             state, _ = chunk(state)
             jax.block_until_ready(state)
-        dt = time.perf_counter() - t0
-        sps = runs * num_envs * cfg.num_steps * iterations / dt
-        rows.append({"layer": f"train iteration ({runs} run{'s' if runs > 1 else ''})", "batch": num_envs * runs,
-                     "compile_s": compile_s, "steps_per_s": sps, "peak_mem_mb": _peak_memory_mb()})
-    return rows
+    else:
+        state, _ = chunk(state)
+        jax.block_until_ready(state)
+    dt = time.perf_counter() - t0
+    sps = runs * num_envs * cfg.num_steps * iterations / dt
+    return [{"layer": f"train iteration ({runs} run{'s' if runs > 1 else ''})", "batch": num_envs * runs,
+                 "compile_s": compile_s, "steps_per_s": sps, "peak_mem_mb": _peak_memory_mb()}]
 
 
 def main(argv=None):

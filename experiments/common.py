@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from omega.agents.config import PPOConfig, TrainConfig
 from omega.agents.variants import VARIANTS, variant_array
-from omega.physics.config import EnvConfig, PushConfig, override
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig
 
@@ -24,6 +25,15 @@ PRESETS = {
                   eval_episodes=32, eval_seconds=20.0, terrain="mixed"),
 }
 ALL_TERRAINS = TerrainConfig(types=("flat", "slope", "rough_slope", "stairs"), proportions=(0.4, 0.2, 0.2, 0.2))
+
+
+def nominal_2d_config(seconds: float) -> EnvConfig:
+    """The training env for controlled comparisons: 2D, flat, nominal parameters (no domain
+    randomization; foot friction 1.0 like both MJCF models), no pushes, no initial tilt, episodes
+    of ``seconds`` (+1 s so that a run of that length never times out)."""
+    rz = dataclasses.replace(RandomizationConfig.off(), friction=(1.0, 1.0))
+    return EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0,
+                     episode_length_s=seconds + 1.0)
 
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:

@@ -35,10 +35,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from omega.evaluation import FLIGHT_CLEARANCE_M  # noqa: E402
-from omega.physics.config import EnvConfig, NoiseConfig, PushConfig, RandomizationConfig, override  # noqa: E402
+from omega.evaluation import gait_init, gait_summary, gait_update  # noqa: E402
+from omega.physics.config import override  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import write_json  # noqa: E402
+from experiments.common import nominal_2d_config, write_json  # noqa: E402
 
 PERIOD_S = 0.4  # the paper's simulation experiment period
 SECONDS = 10.0
@@ -46,66 +46,45 @@ SECONDS = 10.0
 AMPLITUDES = (0.2, 0.4, 0.6, 0.8, 1.0)
 OFFSETS = (-0.4, 0.0, 0.4)
 SHIFTS = tuple(2.0 * math.pi * k / 8 for k in range(8))
-PHASE_COS, PHASE_SIN = 9, 10  # indices of cos φ, sin φ in o_t (omega.physics.env)
 
 
 def audit_env(seconds: float = SECONDS, assignments=()) -> HopperEnv:
-    """The training env, 2D, flat, nominal parameters (foot friction 1.0), no pushes, no noise,
-    with ``assignments`` ("NAME=VALUE", :func:`omega.physics.config.override`) applied, e.g.
-    other reward weights to audit before training with them."""
-    rz = dataclasses.replace(RandomizationConfig.off(), friction=(1.0, 1.0), obs_noise_scale=(0.0, 0.0))
-    cfg = EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0,
-                    noise=NoiseConfig(), episode_length_s=seconds + 1.0)
+    """:func:`experiments.common.nominal_2d_config` without sensor noise, with ``assignments``
+    ("NAME=VALUE", :func:`omega.physics.config.override`) applied, e.g. other reward weights to
+    audit before training with them."""
+    cfg = nominal_2d_config(seconds)
+    cfg = dataclasses.replace(cfg, randomization=dataclasses.replace(cfg.randomization, obs_noise_scale=(0.0, 0.0)))
     return HopperEnv(override(cfg, assignments))
 
 
 def make_rollout(env: HopperEnv, steps: int, action_fn, record: bool = False):
-    """``run(key, args) -> dict`` of one episode: survival, gait figures and Σ of every reward
-    term while alive. ``action_fn(obs, half_phase, args) -> raw action``. With ``record`` the
-    result also holds per-step traces (``trace``: the env's reward, contact, failure)."""
+    """``run(key, args) -> dict`` of one episode: omega.evaluation's gait summary and Σ of every
+    reward term while alive (and on the failing step, which pays the termination penalty).
+    ``action_fn(obs, half_phase, args) -> raw action``. With ``record`` the result also holds
+    per-step traces (``trace``: the env's reward, contact, failure)."""
     names = [n for n, _ in env.config.rewards.weights]
     dt = env.config.control_dt
 
     def run(key, args):
         s = env.with_command(env.reset(key), jnp.zeros(2), jnp.float32(PERIOD_S))
-        s = s.replace(obs={**s.obs, "state": s.obs["state"].at[13].set(PERIOD_S)})
-        zero = jnp.float32(0.0)
-        acc0 = dict(alive=jnp.bool_(True), steps=jnp.int32(0), prev_contact=jnp.float32(1.0), tds=jnp.int32(0),
-                    last_td=zero, interval=zero, cycle_max=zero, cycles=jnp.int32(0), flights=jnp.int32(0),
-                    terms={n: zero for n in names})
+        acc0 = dict(gait=gait_init(), terms={n: jnp.float32(0.0) for n in names})
 
         def body(carry, k):
             s, acc = carry
             t_now = k.astype(jnp.float32) * dt  # the phase the env shows in s.obs
             half = -math.pi + 2.0 * math.pi * jnp.mod(t_now / PERIOD_S, 1.0)  # φ/2 ∈ [−π, π)
             s = env.step_no_reset(s, action_fn(s.obs, half, args))
-            alive = acc["alive"] & (s.info["failure"] <= 0)
-            t = (k + 1).astype(jnp.float32) * dt
-            c = s.info["contact"]
-            td = (c > 0) & (acc["prev_contact"] <= 0) & alive
-            done = td & (acc["tds"] > 0)
-            a = alive.astype(jnp.float32)
-            # the termination term is paid on the failing step itself
-            paid = (alive | (acc["alive"] & ~alive)).astype(jnp.float32)
-            new = dict(alive=alive, steps=acc["steps"] + alive.astype(jnp.int32), prev_contact=c,
-                       tds=acc["tds"] + td.astype(jnp.int32), last_td=jnp.where(td, t, acc["last_td"]),
-                       interval=acc["interval"] + jnp.where(done, t - acc["last_td"], 0.0),
-                       cycle_max=jnp.where(td, 0.0, jnp.maximum(acc["cycle_max"], s.info["foot_clearance"] * a)),
-                       cycles=acc["cycles"] + done.astype(jnp.int32),
-                       flights=acc["flights"] + (done & (acc["cycle_max"] >= FLIGHT_CLEARANCE_M)).astype(jnp.int32),
-                       terms={n: acc["terms"][n] + paid * s.metrics[n] for n in names})
-            trace = dict(reward=s.reward, contact=c, failure=s.info["failure"]) if record else None
+            gait = gait_update(acc["gait"], s.info, (k + 1).astype(jnp.float32) * dt)
+            paid = acc["gait"]["alive"].astype(jnp.float32)  # alive before this step: pays this step's reward
+            new = dict(gait=gait, terms={n: acc["terms"][n] + paid * s.metrics[n] for n in names})
+            trace = dict(reward=s.reward, contact=s.info["contact"], failure=s.info["failure"]) if record else None
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (s, acc0), jnp.arange(steps))
-        alive_s = jnp.maximum(acc["steps"], 1).astype(jnp.float32) * dt
-        cyc = jnp.maximum(acc["cycles"], 1)
-        return dict(survival_time_s=acc["steps"].astype(jnp.float32) * dt, hops=acc["cycles"],
-                    flight_fraction=jnp.where(acc["cycles"] > 0, acc["flights"] / cyc, 0.0),
-                    hop_period_s=jnp.where(acc["cycles"] > 0, acc["interval"] / cyc, jnp.nan),
-                    rates={n: acc["terms"][n] / alive_s for n in names},
-                    total_rate=sum(acc["terms"][n] for n in names) / alive_s,
-                    total=sum(acc["terms"][n] for n in names), **({"trace": trace} if record else {}))
+        alive_s = jnp.maximum(acc["gait"]["steps"], 1).astype(jnp.float32) * dt
+        total = sum(acc["terms"][n] for n in names)
+        return dict(**gait_summary(acc["gait"], dt), rates={n: acc["terms"][n] / alive_s for n in names},
+                    total_rate=total / alive_s, total=total, **({"trace": trace} if record else {}))
 
     return run
 

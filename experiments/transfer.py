@@ -54,9 +54,9 @@ from omega.deploy import (  # noqa: E402
 )
 from omega.kin import fk  # noqa: E402
 from omega.physics import robot as rb  # noqa: E402
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
+from omega.physics.config import EnvConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, time_budget_s, write_json  # noqa: E402
+from experiments.common import PRESETS, nominal_2d_config, time_budget_s, write_json  # noqa: E402
 
 # The experiment (chosen; the paper's 2D flat-ground robot test ran T = 0.38 s, 0.2 m/s).
 COMMAND_M_S = (0.2, 0.0)  # along world x: the planar base moves in the x–z plane
@@ -134,25 +134,14 @@ def train_row_policy(kind: str, out_dir: Path, preset_name: str, overrides: dict
 # --------------------------------------------------------------------------------------------
 
 
-def sim_env_config(seconds: float) -> EnvConfig:
-    """The training simulation for the comparison: 2D, flat, no randomization (nominal
-    parameters; foot friction 1.0 like both MJCF models), no pushes, no initial tilt."""
-    rz = dataclasses.replace(RandomizationConfig.off(), friction=(1.0, 1.0))
-    return EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0,
-                     episode_length_s=seconds + 1.0)
-
-
 def run_training_sim(env: HopperEnv, policy, seconds: float, command, period, seed: int = 0) -> dict:
     """One episode in the training simulation with any ``obs_dict -> raw action`` policy: the
-    jitted ``env.step_no_reset`` stepped from Python, the command and period set as
-    omega.evaluation does (also in o_0 and its history)."""
+    jitted ``env.step_no_reset`` stepped from Python, the command and period set with
+    ``env.with_command`` (as omega.evaluation does)."""
     steps = int(round(seconds * env.config.policy_hz))
     strong = lambda t: jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), t)  # noqa: E731
-    state = env.with_command(jax.jit(env.reset)(jax.random.PRNGKey(seed)), jnp.asarray(command, jnp.float32), jnp.float32(period))
-    obs0 = dict(state.obs)
-    obs0["state"] = obs0["state"].at[11:14].set(jnp.asarray([command[0], command[1], period], jnp.float32))
-    obs0["history"] = jnp.tile(obs0["state"][None], (obs0["history"].shape[0], 1))
-    state = strong(state.replace(obs=obs0, history=obs0["history"]))
+    state = strong(jax.jit(env.with_command)(jax.jit(env.reset)(jax.random.PRNGKey(seed)),
+                                             jnp.asarray(command, jnp.float32), jnp.float32(period)))
     step = jax.jit(env.step_no_reset)
     keys = ("tau_parallel", "base_lin_vel", "base_rpy", "base_pos", "contact", "failure")
     rec = {k: [] for k in keys}
@@ -531,7 +520,7 @@ def main(argv=None):
     # ---- row 1: torque mapping
     pol = _load_policy("--policy", a.policy)
     print(f"[transfer] torque-mapping policy: {pol.info['path']} run {pol.info['run_index']} (iteration {pol.info['iteration']})", flush=True)
-    env = HopperEnv(sim_env_config(a.seconds))
+    env = HopperEnv(nominal_2d_config(a.seconds))
     tm_map = lambda: TorqueMappingActions.from_env_config(env.config)  # noqa: E731
     sim = run_training_sim(env, pol, a.seconds, command, period)
     m_sim = episode_metrics(sim, command)
@@ -568,7 +557,7 @@ def main(argv=None):
         print(f"[transfer] joint-target mapping: not run ({why})", flush=True)
     else:
         pol_jt = _load_policy("joint-target policy", jt_dir)
-        env_jt = joint_target_env(sim_env_config(a.seconds))
+        env_jt = joint_target_env(nominal_2d_config(a.seconds))
         sim_jt = run_training_sim(env_jt, pol_jt, a.seconds, command, period)
         m_sim_jt = episode_metrics(sim_jt, command)
         jt_map = lambda: joint_target_actions(env_jt)  # noqa: E731
@@ -614,7 +603,7 @@ def main(argv=None):
                          notes=f"no policy: pass --parallel-sim-policy DIR or --train-parallel-sim; {note3}"))
     else:
         pol_ps = _load_policy("parallel-simulation policy", ps_dir)
-        env_ps = parallel_sim_env(sim_env_config(a.seconds))
+        env_ps = parallel_sim_env(nominal_2d_config(a.seconds))
         sim_ps = run_training_sim(env_ps, pol_ps, a.seconds, command, period)
         m_sim_ps = episode_metrics(sim_ps, command)
         ps_map = lambda: TorqueMappingActions.from_env_config(env_ps.config)  # noqa: E731  (same motor-target action)

@@ -37,6 +37,46 @@ def make_policy(nets: Networks, normalize: bool = True, obs_clip: float | None =
     return policy
 
 
+def gait_init() -> Dict[str, jnp.ndarray]:
+    """The running gait counters of one episode (see the module docstring), before its first step."""
+    zero = jnp.float32(0.0)
+    return dict(alive=jnp.bool_(True), steps=jnp.int32(0), prev_contact=jnp.float32(1.0), touchdowns=jnp.int32(0),
+                last_td=zero, interval_sum=zero, cycle_max=zero, cycles=jnp.int32(0), flight_cycles=jnp.int32(0))
+
+
+def gait_update(acc: Dict[str, jnp.ndarray], info: Dict[str, jnp.ndarray], t: jnp.ndarray) -> Dict[str, jnp.ndarray]:
+    """The counters after one control step ending at time ``t`` [s] with the env's ``info``
+    (``failure``, ``contact``, ``foot_clearance``). Episodes start "in contact": the first
+    touchdown counted is the first landing."""
+    alive_now = acc["alive"] & (info["failure"] <= 0)
+    contact = info["contact"]
+    td = (contact > 0) & (acc["prev_contact"] <= 0) & alive_now
+    cycle_done = td & (acc["touchdowns"] > 0)
+    return dict(
+        alive=alive_now,
+        steps=acc["steps"] + alive_now.astype(jnp.int32),
+        prev_contact=contact,
+        touchdowns=acc["touchdowns"] + td.astype(jnp.int32),
+        last_td=jnp.where(td, t, acc["last_td"]),
+        interval_sum=acc["interval_sum"] + jnp.where(cycle_done, t - acc["last_td"], 0.0),
+        cycle_max=jnp.where(td, 0.0, jnp.maximum(acc["cycle_max"], info["foot_clearance"])),
+        cycles=acc["cycles"] + cycle_done.astype(jnp.int32),
+        flight_cycles=acc["flight_cycles"] + (cycle_done & (acc["cycle_max"] >= FLIGHT_CLEARANCE_M)).astype(jnp.int32),
+    )
+
+
+def gait_summary(acc: Dict[str, jnp.ndarray], dt: float) -> Dict[str, jnp.ndarray]:
+    """survived, survival_time_s, hop_period_s (NaN without a full cycle), flight_fraction, hops."""
+    cycles = jnp.maximum(acc["cycles"], 1)
+    return dict(
+        survived=acc["alive"].astype(jnp.float32),
+        survival_time_s=acc["steps"].astype(jnp.float32) * dt,
+        hop_period_s=jnp.where(acc["cycles"] > 0, acc["interval_sum"] / cycles, jnp.nan),
+        flight_fraction=jnp.where(acc["cycles"] > 0, acc["flight_cycles"] / cycles, 0.0),
+        hops=acc["cycles"].astype(jnp.float32),
+    )
+
+
 def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False) -> Callable:
     """Build ``evaluate(params, obs_stats, variant, command (2,), period (), key) -> dict``, one
     episode of ``num_steps`` control steps without auto-reset (vmap it over episodes).
@@ -48,56 +88,28 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
 
     def evaluate(params, obs_stats, variant, command, period, key):
         state = env.with_command(env.reset(key), command, period)
-        obs0 = dict(state.obs)
-        obs0["state"] = obs0["state"].at[11:14].set(jnp.concatenate([jnp.asarray(command, jnp.float32), jnp.asarray(period, jnp.float32)[None]]))
-        obs0["history"] = jnp.tile(obs0["state"][None], (obs0["history"].shape[0], 1))
-        state = state.replace(obs=obs0, history=obs0["history"])
-        init = dict(alive=jnp.bool_(True), steps=jnp.int32(0), err=jnp.float32(0.0), prev_contact=jnp.float32(1.0),
-                    touchdowns=jnp.int32(0), last_td=jnp.float32(0.0), interval_sum=jnp.float32(0.0),
-                    cycle_max=jnp.float32(0.0), cycles=jnp.int32(0), flight_cycles=jnp.int32(0))
+        init = dict(gait=gait_init(), err=jnp.float32(0.0))
 
         def body(carry, k):
             s, acc = carry
             action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
             s = env.step_no_reset(s, action)
-            alive_now = acc["alive"] & (s.info["failure"] <= 0)
-            a = alive_now.astype(jnp.float32)
             t = (k + 1).astype(jnp.float32) * dt
+            gait = gait_update(acc["gait"], s.info, t)
+            a = gait["alive"].astype(jnp.float32)
             err = jnp.linalg.norm(s.info["base_lin_vel"][:2] - command)
-            contact = s.info["contact"]
-            td = (contact > 0) & (acc["prev_contact"] <= 0) & alive_now
-            cycle_done = td & (acc["touchdowns"] > 0)
-            new = dict(
-                alive=alive_now,
-                steps=acc["steps"] + alive_now.astype(jnp.int32),
-                err=acc["err"] + a * err,
-                prev_contact=contact,
-                touchdowns=acc["touchdowns"] + td.astype(jnp.int32),
-                last_td=jnp.where(td, t, acc["last_td"]),
-                interval_sum=acc["interval_sum"] + jnp.where(cycle_done, t - acc["last_td"], 0.0),
-                cycle_max=jnp.where(td, 0.0, jnp.maximum(acc["cycle_max"], s.info["foot_clearance"])),
-                cycles=acc["cycles"] + cycle_done.astype(jnp.int32),
-                flight_cycles=acc["flight_cycles"] + (cycle_done & (acc["cycle_max"] >= FLIGHT_CLEARANCE_M)).astype(jnp.int32),
-            )
+            new = dict(gait=gait, err=acc["err"] + a * err)
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,
                              q_serial=s.info["q_serial"], q_parallel=s.info["q_parallel"], tau_parallel=s.info["tau_parallel"],
-                             contact=contact, phase=s.info["phase"], clearance=s.info["foot_clearance"],
+                             contact=s.info["contact"], phase=s.info["phase"], clearance=s.info["foot_clearance"],
                              base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos)
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))
-        steps = jnp.maximum(acc["steps"], 1)
-        cycles = jnp.maximum(acc["cycles"], 1)
-        out: Dict[str, jnp.ndarray] = dict(
-            survived=acc["alive"].astype(jnp.float32),
-            survival_time_s=acc["steps"].astype(jnp.float32) * dt,
-            speed_error=acc["err"] / steps,
-            hop_period_s=jnp.where(acc["cycles"] > 0, acc["interval_sum"] / cycles, jnp.nan),
-            flight_fraction=jnp.where(acc["cycles"] > 0, acc["flight_cycles"] / cycles, 0.0),
-            hops=acc["cycles"].astype(jnp.float32),
-        )
+        out: Dict[str, jnp.ndarray] = gait_summary(acc["gait"], dt)
+        out["speed_error"] = acc["err"] / jnp.maximum(acc["gait"]["steps"], 1)
         if record:
             out["trace"] = trace
         return out

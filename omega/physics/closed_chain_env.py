@@ -67,16 +67,20 @@ class ClosedChainEnv(HopperEnv):
                              f"(1, 1), got {cfg.randomization.leg_length_scale}. Use closed_chain_config(config).")
         if cfg.low_level != "parallel_pd":
             raise ValueError(f"the closed chain has no serial joints: low_level must be 'parallel_pd', got {cfg.low_level!r}")
-        super().__init__(cfg)  # builds the template too (cheap); replaced below
-        self.mj_model, self.index = pm.build_parallel_model(cfg.physics_dt, cfg.planar, self.hfield)
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._data0 = mjx.make_data(self.mj_model)
+        super().__init__(cfg)
         ix = self.index
-        self._link_bodies = np.concatenate([ix.thigh_bodies, ix.shank_bodies])
-        nominal = np.full(3, cfg.nominal_motor_rad)
-        q_nom = pm.assembled_qpos(self.mj_model, ix, nominal)
+        q_nom = pm.assembled_qpos(self.mj_model, ix, np.full(3, cfg.nominal_motor_rad))
         self._leg_qpos_idx = np.concatenate([ix.motor_qpos, ix.knee_qpos.reshape(-1)])
         self._leg_qpos_nominal = jnp.asarray(q_nom[self._leg_qpos_idx], jnp.float32)
+        self._nominal_foot = fk(self._nominal_motor, DEFAULT_LEG)  # stands in where FK^P is undefined
+
+    def _build_model(self):
+        """The closed-chain MJCF (omega.physics.parallel_model) and its index."""
+        return pm.build_parallel_model(self.config.physics_dt, self.config.planar, self.hfield)
+
+    def _link_body_ids(self) -> np.ndarray:
+        """The three thighs and three shanks."""
+        return np.concatenate([self.index.thigh_bodies, self.index.shank_bodies])
 
     # ------------------------------------------------------------------ leg state
 
@@ -97,7 +101,7 @@ class ClosedChainEnv(HopperEnv):
         q_par, _ = self.motor_state(data.qpos, data.qvel)
         foot = fk(q_par, DEFAULT_LEG)
         valid = jnp.all(q_par >= DEFAULT_LEG.q_min - 1e-3) & jnp.all(q_par <= DEFAULT_LEG.q_max + 1e-3) & jnp.all(jnp.isfinite(foot))
-        foot = jnp.where(jnp.isfinite(foot), foot, fk(self._nominal_motor, DEFAULT_LEG))
+        foot = jnp.where(jnp.isfinite(foot), foot, self._nominal_foot)
         return q_par, foot, serial_ik(foot), valid
 
     def closure_error(self, data) -> jnp.ndarray:

@@ -35,6 +35,7 @@ from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
 
 OBS_SIZE = 17
+OBS_COMMAND_PERIOD = slice(11, 14)  # v_x, v_y [m/s], T [s] in o_t (and in the privileged state's o_t part)
 PRIVILEGED_SIZE = 26
 ESTIMATOR_TARGET_SIZE = 4
 ACTION_SIZE = 3
@@ -131,7 +132,7 @@ class HopperEnv:
         cfg = self.config
         self.history_len = cfg.history_len
         self.hfield = None if cfg.terrain.is_flat else build_heightfield(cfg.terrain)
-        self.mj_model, self.index = build_template_model(cfg.physics_dt, cfg.planar, self.hfield)
+        self.mj_model, self.index = self._build_model()
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mj_model)
         self._nominal_motor = jnp.full(3, cfg.nominal_motor_rad)
@@ -155,9 +156,16 @@ class HopperEnv:
             types = np.tile(np.arange(len(cfg.terrain.types)), cfg.terrain.levels)
             self._tile_logits = jnp.asarray(np.log(cfg.terrain.weights[types] + 1e-12), jnp.float32)
         self._w = {n: float(w) for n, w in cfg.rewards.weights}
-        self._link_bodies = np.array(
-            [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("roll_link", "upper_leg", "lower_leg")]
-        )
+        self._link_bodies = self._link_body_ids()
+
+    def _build_model(self):
+        """The MuJoCo model of the body and its index (here: the serial template)."""
+        return build_template_model(self.config.physics_dt, self.config.planar, self.hfield)
+
+    def _link_body_ids(self) -> np.ndarray:
+        """The leg bodies whose masses the link-mass randomization scales (one factor each)."""
+        return np.array([mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, n)
+                         for n in ("roll_link", "upper_leg", "lower_leg")])
 
     # ------------------------------------------------------------------ terrain and base pose
 
@@ -224,9 +232,16 @@ class HopperEnv:
         )
 
     def with_command(self, state: EnvState, command, period) -> EnvState:
-        """Override the episode's command (2,) [m/s] and gait period [s] (evaluation)."""
-        params = state.params.replace(command=jnp.asarray(command, jnp.float32), period=jnp.asarray(period, jnp.float32))
-        return state.replace(params=params)
+        """Override the episode's command (2,) [m/s] and gait period [s] (evaluation), in its
+        parameters and in what the policy sees now: o_t, its history and the privileged state."""
+        command, period = jnp.asarray(command, jnp.float32), jnp.asarray(period, jnp.float32)
+        params = state.params.replace(command=command, period=period)
+        value = jnp.concatenate([command, period[None]])
+        obs = dict(state.obs)
+        obs["state"] = obs["state"].at[OBS_COMMAND_PERIOD].set(value)
+        obs["history"] = obs["history"].at[:, OBS_COMMAND_PERIOD].set(value)
+        obs["privileged_state"] = obs["privileged_state"].at[OBS_COMMAND_PERIOD].set(value)
+        return state.replace(params=params, obs=obs, history=obs["history"])
 
     # ------------------------------------------------------------------ reset / step
 
