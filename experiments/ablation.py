@@ -72,6 +72,27 @@ def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, ove
     return {k: np.asarray(v).reshape(v.shape[0], len(periods), len(speeds), n_ep) for k, v in out.items()}
 
 
+METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "flight_fraction")
+
+
+def state_from_policies(state, file: Path, runs, preset_name: str):
+    """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
+    variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
+    --eval-only where the checkpoints did not travel (a GPU run brought back without them)."""
+    from omega.api import load_policy
+
+    got = []
+    for v, seed in runs:
+        try:
+            _, info = load_policy(str(file), run=(v, seed), preset=preset_name)
+        except (KeyError, ValueError, IndexError) as e:
+            raise SystemExit(f"--eval-only: {file} does not hold run ({v}, seed {seed}): {e}")
+        got.append(info)
+    return state.replace(params=stack_trees([g["params"] for g in got]), obs_stats=stack_trees([g["obs_stats"] for g in got]),
+                         variant=stack_trees([g["variant"] for g in got]),
+                         iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype))
+
+
 def in_distribution(speed, period, env_cfg):
     return env_cfg.cmd_vx_range[0] <= speed <= env_cfg.cmd_vx_range[1] and env_cfg.period_range[0] <= period <= env_cfg.period_range[1]
 
@@ -158,9 +179,13 @@ def main(argv=None):
 
         mgr = ckpt.make_manager(str(out / "train" / ckpt.CHECKPOINT_SUBDIR))
         got = ckpt.restore_latest(mgr, state)
-        if got is None:
-            raise SystemExit(f"--eval-only: no checkpoint in {out / 'train'}")
-        state = got[1]
+        if got is not None:
+            state = got[1]
+        elif (out / POLICIES_FILE).is_file():
+            print(f"[ablation] --eval-only: no checkpoint in {out / 'train'}; evaluating {out / POLICIES_FILE}", flush=True)
+            state = state_from_policies(state, out / POLICIES_FILE, runs, a.preset)
+        else:
+            raise SystemExit(f"--eval-only: no checkpoint in {out / 'train'} and no {POLICIES_FILE} in {out}")
     t_train = time.perf_counter() - t_start
     _append_timing(out, {"train_seconds": t_train, "eval": not a.train_only, "device": jax.devices()[0].device_kind,
                          "iterations_after": int(np.max(np.asarray(state.iteration)))})
@@ -176,14 +201,18 @@ def main(argv=None):
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
     calls = [json.loads(x) for x in (out / TIMING_FILE).read_text().splitlines() if x.strip()]
-    t_study = sum(c["train_seconds"] for c in calls) + (t_total - t_train)  # every call's training + this evaluation
+    # every call's training on this kind of device + this evaluation (an --eval-only on the CPU of a
+    # GPU-trained sweep does not add the GPU's training time to a CPU wall time)
+    dev = jax.devices()[0].device_kind
+    calls = [c for c in calls if c.get("device", dev) == dev]
+    t_study = sum(c["train_seconds"] for c in calls) + (t_total - t_train)
 
     # ---- tables
     rows = []
     per_variant = {}
     for v in variants:
         idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
-        seed_means = {k: np.nanmean(res[k][idx], axis=-1) for k in ("speed_error", "survived", "hop_period_s", "flight_fraction")}
+        seed_means = {k: np.nanmean(res[k][idx], axis=-1) for k in METRICS}
         per_variant[v] = {k: np.nanmean(x, axis=0) for k, x in seed_means.items()}
         for i, per in enumerate(periods):
             for j, spd in enumerate(speeds):
@@ -203,8 +232,8 @@ def main(argv=None):
         def agg(key, mask):
             per_seed = [float(np.nanmean(res[key][i][mask])) for i in idx]
             return {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)), "per_seed": per_seed}
-        summary[v] = {"id": {k: agg(k, id_mask) for k in ("speed_error", "survived", "hop_period_s", "flight_fraction")},
-                      "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "survived")}}
+        summary[v] = {"id": {k: agg(k, id_mask) for k in METRICS},
+                      "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "period_speed_error", "survived")}}
     ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
     write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
@@ -217,14 +246,17 @@ def main(argv=None):
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
              f"device {jax.devices()[0].device_kind}; wall time {t_study / 60:.1f} min over {len(calls)} call(s) of this command "
              f"(this call {t_total / 60:.1f} min, its training {t_train / 60:.1f} min; compile included).", "",
-             "| variant | ID speed error [m/s] | ID survival | OOD speed error | OOD survival | hop period (ID) [s] | cycles with flight (ID) |",
-             "|---|---|---|---|---|---|---|"]
+             "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "
+             "hop period (ID) [s] | cycles with flight (ID) |",
+             "|---|---|---|---|---|---|---|---|"]
     for v in variants:
         s = summary[v]
         f = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"  # noqa: E731
-        lines.append(f"| {v} | {f(s['id']['speed_error'])} | {f(s['id']['survived'])} | {f(s['ood']['speed_error'])} | "
+        lines.append(f"| {v} | {f(s['id']['speed_error'])} | {f(s['id']['period_speed_error'])} | {f(s['id']['survived'])} | {f(s['ood']['speed_error'])} | "
                      f"{f(s['ood']['survived'])} | {f(s['id']['hop_period_s'])} | {f(s['id']['flight_fraction'])} |")
-    lines += ["", f"Ranking by in-distribution speed error (best first): {' > '.join(ranking)}. Spread is ± std across seeds.",
+    lines += ["", f"Ranking by in-distribution speed error (best first): {' > '.join(ranking)}. Spread is ± std across seeds. "
+              "Speed error: mean |v_xy − v_cmd| per step; period-mean: the same for the mean velocity of each whole "
+              "window of one commanded period T (omega.evaluation).",
               "", *[f"![{p.stem}]({p.name})" for p in figs]]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:4 + 2 + len(variants) + 2]))

@@ -111,10 +111,28 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False):
     return rows
 
 
-def bench_rollout(num_envs: int, iterations: int):
+def train_cfg(num_envs: int, iterations: int, spec: str = ""):
+    """The benchmark's TrainConfig, with ``spec`` (comma list of NAME=VALUE on TrainConfig, e.g.
+    ``ppo.num_epochs=1,network.matmul_precision=BF16_BF16_F32``) applied."""
+    from omega.agents.config import TrainConfig
+    from omega.physics.config import assign_fields
+
+    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
+    try:
+        cfg = assign_fields(cfg, [x for x in spec.split(",") if x.strip()], "--train-cfg")
+        cfg.validate()
+    except ValueError as e:
+        raise SystemExit(f"--train-cfg: {e}")
+    return cfg
+
+
+def _label(layer: str, spec: str) -> str:
+    return f"{layer} [{spec}]" if spec else layer
+
+
+def bench_rollout(num_envs: int, iterations: int, spec: str = ""):
     """The rollout alone (env steps + encoder/actor/critic inference, no PPO update), scanned
     ``iterations`` times at fixed parameters: training minus this is the update's cost."""
-    from omega.agents.config import TrainConfig
     from omega.agents.rollout import make_rollout
     from omega.agents.train import make_trainer
     from omega.agents.variants import variant_array
@@ -122,7 +140,7 @@ def bench_rollout(num_envs: int, iterations: int):
     from omega.physics.env import HopperEnv
 
     env = HopperEnv(EnvConfig())
-    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
+    cfg = train_cfg(num_envs, iterations, spec)
     trainer = make_trainer(cfg, env)
     rollout = make_rollout(env, trainer.networks, cfg)
     st = jax.jit(trainer.init)(jax.random.PRNGKey(0), variant_array("proposed"))
@@ -137,14 +155,13 @@ def bench_rollout(num_envs: int, iterations: int):
 
     first, best = _timeit(jax.jit(many), st, repeats=2)
     sps = num_envs * cfg.num_steps * iterations / best
-    return [{"layer": "rollout only (1 run)", "batch": num_envs, "compile_s": first, "steps_per_s": sps,
+    return [{"layer": _label("rollout only (1 run)", spec), "batch": num_envs, "compile_s": first, "steps_per_s": sps,
              "peak_mem_mb": _peak_memory_mb()}]
 
 
-def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | None = None):
+def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | None = None, spec: str = ""):
     """One timed chunk of ``iterations`` fused training iterations, ``runs`` runs vmapped (1: a
-    single run, traced with jax.profiler into ``profile_dir`` if given)."""
-    from omega.agents.config import TrainConfig
+    single run, traced with jax.profiler into ``profile_dir`` if given); ``spec`` as in train_cfg."""
     from omega.agents.train import make_trainer
     from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
@@ -155,7 +172,7 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
               f"can deadlock XLA's CPU thread pool (see experiments.common.make_sweep_chunk)", flush=True)
         return []
     env = HopperEnv(EnvConfig())
-    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
+    cfg = train_cfg(num_envs, iterations, spec)
     trainer = make_trainer(cfg, env)
     names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
     state = init_sweep(trainer, [(v, i) for i, v in enumerate(names)])
@@ -174,7 +191,7 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
         jax.block_until_ready(state)
     dt = time.perf_counter() - t0
     sps = runs * num_envs * cfg.num_steps * iterations / dt
-    return [{"layer": f"train iteration ({runs} run{'s' if runs > 1 else ''})", "batch": num_envs * runs,
+    return [{"layer": _label(f"train iteration ({runs} run{'s' if runs > 1 else ''})", spec), "batch": num_envs * runs,
                  "compile_s": compile_s, "steps_per_s": sps, "peak_mem_mb": _peak_memory_mb()}]
 
 
@@ -186,6 +203,9 @@ def main(argv=None):
     p.add_argument("--train-envs", type=int, default=256, help="environments per training run")
     p.add_argument("--sweep", type=int, default=15, help="runs in the vmapped sweep (3 variants x 5 seeds = 15)")
     p.add_argument("--train-iterations", type=int, default=2, help="iterations per timed chunk")
+    p.add_argument("--train-cfg", action="append", default=[], metavar="SPEC",
+                   help="extra single-run rollout/train rows with TrainConfig changed by SPEC, a comma list of NAME=VALUE "
+                        "(repeatable), e.g. ppo.num_epochs=1 or network.matmul_precision=BF16_BF16_F32")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of one single-run training chunk to this folder")
     p.add_argument("--out", default="runs/benchmark.json", help="JSON output path")
     a = p.parse_args(argv)
@@ -220,19 +240,22 @@ def main(argv=None):
     if "env" in only:
         add(bench_env(batches))
     raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
+    def ratio(new_rows):  # each row against raw stepping at the same total batch, where measured
+        for r in new_rows:
+            if r["batch"] in raw:
+                r["ratio"] = r["steps_per_s"] / raw[r["batch"]]
+        return new_rows
+
+    specs = [""] + list(a.train_cfg)
     if "rollout" in only:
-        ro = bench_rollout(a.train_envs, a.train_iterations)
-        for r in ro:
-            if a.train_envs in raw:
-                r["ratio"] = r["steps_per_s"] / raw[a.train_envs]
-        add(ro)
+        for spec in specs:  # a change of PPO alone leaves the rollout as it is
+            if not spec or "network." in spec or "num_steps" in spec:
+                add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec)))
     if "train" in only:
         for runs in sorted({1, a.sweep}):
-            tr = bench_train(a.train_envs, runs, a.train_iterations, a.profile)
-            for r in tr:
-                if a.train_envs in raw:
-                    r["ratio"] = r["steps_per_s"] / raw[a.train_envs] / (r["batch"] // a.train_envs)
-            add(tr)
+            add(ratio(bench_train(a.train_envs, runs, a.train_iterations, a.profile)))
+        for spec in a.train_cfg:
+            add(ratio(bench_train(a.train_envs, 1, a.train_iterations, None, spec)))
     if "closed_chain" in only:
         add(bench_env(batches, closed_chain=True))
     print(f"wrote {out}")

@@ -61,7 +61,7 @@ def make_rollout(env: HopperEnv, steps: int, action_fn, record: bool = False):
     """``run(key, args) -> dict`` of one episode: omega.evaluation's gait summary and Σ of every
     reward term while alive (and on the failing step, which pays the termination penalty).
     ``action_fn(obs, half_phase, args) -> raw action``. With ``record`` the result also holds
-    per-step traces (``trace``: the env's reward, contact, failure)."""
+    per-step traces (``trace``: the env's reward, contact, failure, phase)."""
     names = [n for n, _ in env.config.rewards.weights]
     dt = env.config.control_dt
 
@@ -77,7 +77,8 @@ def make_rollout(env: HopperEnv, steps: int, action_fn, record: bool = False):
             gait = gait_update(acc["gait"], s.info, (k + 1).astype(jnp.float32) * dt)
             paid = acc["gait"]["alive"].astype(jnp.float32)  # alive before this step: pays this step's reward
             new = dict(gait=gait, terms={n: acc["terms"][n] + paid * s.metrics[n] for n in names})
-            trace = dict(reward=s.reward, contact=s.info["contact"], failure=s.info["failure"]) if record else None
+            trace = dict(reward=s.reward, contact=s.info["contact"], failure=s.info["failure"],
+                         phase=s.info["phase"]) if record else None
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (s, acc0), jnp.arange(steps))

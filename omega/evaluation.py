@@ -5,7 +5,11 @@ Everything here is jittable and vmappable: one call evaluates many episodes (com
 
 Gait measures, per episode (foot clearance = foot sphere bottom above the terrain, in metres):
   * survival: no failure (fall, tilt, leg out of the parallel workspace) within the episode;
-  * speed error: mean |v_xy − v_cmd| [m/s] over the steps alive, yaw frame;
+  * speed error: mean |v_xy − v_cmd| [m/s] over the steps alive, yaw frame (instantaneous: a
+    hop's own speed swing within a cycle counts as error);
+  * period speed error: mean over consecutive windows of one commanded period T (whole windows
+    alive) of |mean v_xy over the window − v_cmd| [m/s]: how well the average speed of each gait
+    cycle tracks the command, without the within-hop swing;
   * hop period: mean time between consecutive touchdowns [s] (touchdown = contact 0 → 1);
   * flight: fraction of hop cycles (touchdown to touchdown) whose highest clearance reaches
     ``FLIGHT_CLEARANCE_M`` (the acceptance criterion: ≥ 2 cm at apex).
@@ -88,7 +92,9 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
 
     def evaluate(params, obs_stats, variant, command, period, key):
         state = env.with_command(env.reset(key), command, period)
-        init = dict(gait=gait_init(), err=jnp.float32(0.0))
+        window = jnp.maximum(jnp.round(period / dt), 1.0)  # control steps per commanded period
+        zero = jnp.float32(0.0)
+        init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero)
 
         def body(carry, k):
             s, acc = carry
@@ -97,8 +103,14 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             t = (k + 1).astype(jnp.float32) * dt
             gait = gait_update(acc["gait"], s.info, t)
             a = gait["alive"].astype(jnp.float32)
-            err = jnp.linalg.norm(s.info["base_lin_vel"][:2] - command)
-            new = dict(gait=gait, err=acc["err"] + a * err)
+            v_xy = s.info["base_lin_vel"][:2]
+            err = jnp.linalg.norm(v_xy - command)
+            win_v = acc["win_v"] + v_xy
+            closes = jnp.mod((k + 1).astype(jnp.float32), window) == 0  # a window ends with this step
+            win_ok = closes & gait["alive"]  # alive now = alive through the whole window
+            new = dict(gait=gait, err=acc["err"] + a * err, win_v=jnp.where(closes, 0.0, win_v),
+                       win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
+                       windows=acc["windows"] + win_ok.astype(jnp.float32))
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,
@@ -110,6 +122,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))
         out: Dict[str, jnp.ndarray] = gait_summary(acc["gait"], dt)
         out["speed_error"] = acc["err"] / jnp.maximum(acc["gait"]["steps"], 1)
+        out["period_speed_error"] = jnp.where(acc["windows"] > 0, acc["win_err"] / jnp.maximum(acc["windows"], 1.0), jnp.nan)
         if record:
             out["trace"] = trace
         return out

@@ -13,8 +13,11 @@
 #   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
 #             with COMBO_ABL_ARGS (default "--variants proposed --seeds 2 --envs 2048") and the
 #             ps training, both until the deadline (the ablation keeps EVAL_RESERVE for its
-#             evaluation). For a session with time for one call only.
-#   bench     experiments.benchmark (env, rollout, train with a jax.profiler trace) and brax's PPO.
+#             evaluation). For a session with time for one call only. COMBO_ALT="--env NAME=VALUE ..." adds a
+#             third process: the same ablation with those settings (runs/ablation_alt), and gives
+#             each process 30 % of the card's memory (2026-12-16: COMBO_ALT with the phase weights
+#             x3, which became the default). COMBO_PS=0 leaves out the ps training.
+#   bench     experiments.benchmark (env, rollout, train and its splits: 1 epoch, bf16 / f32 matmuls) and brax's PPO.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
@@ -57,22 +60,31 @@ case "$PHASE" in
     MIN_A=$(python -c "print(max(1.0, ($(left) - ${EVAL_RESERVE:-120}) / 60))")
     MIN_B=$(python -c "print(max(1.0, ($(left) - 45) / 60))")
     log "combo: ablation (${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048}) for $MIN_A min + eval, ps for $MIN_B min"
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=${COMBO_ALT:+0.3}; : ${XLA_PYTHON_CLIENT_MEM_FRACTION:=0.45}
+    if [ -n "${COMBO_ALT:-}" ]; then  # a third process: the same ablation with other --env settings
+      log "combo: + the same ablation with $COMBO_ALT into runs/ablation_alt"
+      ( python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
+          $COMBO_ALT --out runs/ablation_alt --train-minutes "$MIN_A" 2>&1 | quiet > runs/ablation_alt.log
+        python -m experiments.plot_training runs/ablation_alt --seeds 2 2>&1 | quiet >> runs/ablation_alt.log ) &
+    fi
     ( python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
         --out runs/ablation_paper --train-minutes "$MIN_A" 2>&1 | quiet > runs/ablation_paper.log
       python -m experiments.plot_training runs/ablation_paper --seeds 2 2>&1 | quiet >> runs/ablation_paper.log ) &
-    python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
-      --out runs/transfer --train-minutes "$MIN_B" 2>&1 | quiet > runs/transfer_ps.log &
+    if [ "${COMBO_PS:-1}" != 0 ]; then
+      python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
+        --out runs/transfer --train-minutes "$MIN_B" 2>&1 | quiet > runs/transfer_ps.log &
+    fi
     wait
-    tail -n 25 runs/ablation_paper.log; tail -n 6 runs/transfer_ps.log
-    pack results_combo runs/ablation_paper runs/ablation_paper.log runs/transfer runs/transfer_ps.log ;;
+    tail -n 25 runs/ablation_paper.log; [ -n "${COMBO_ALT:-}" ] && tail -n 25 runs/ablation_alt.log; tail -n 6 runs/transfer_ps.log 2>/dev/null
+    pack results_combo runs/ablation_paper runs/ablation_paper.log runs/transfer runs/transfer_ps.log $( [ -n "${COMBO_ALT:-}" ] && echo runs/ablation_alt runs/ablation_alt.log ) ;;
   bench)
     log "benchmark"
-    timeout $(( $(left) - 200 )) python -m experiments.benchmark --only env,rollout,train --env-batch 4096,16384,65536 \
-      --train-envs 4096 --sweep 15 --profile runs/profile --out runs/benchmark.json 2>&1 | quiet | tee runs/benchmark.log
+    timeout $(( $(left) - 200 )) python -m experiments.benchmark --only env,rollout,train --env-batch ${BENCH_ENV_BATCH:-4096,61440} \
+      --train-envs 4096 --sweep 15 --train-cfg ppo.num_epochs=1 --train-cfg network.matmul_precision=BF16_BF16_F32 \
+      --train-cfg network.matmul_precision=highest --out runs/benchmark.json 2>&1 | quiet | tee runs/benchmark.log
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
-    pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log runs/profile ;;
+    pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;
   *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench)"; exit 2 ;;
 esac
 log "done"

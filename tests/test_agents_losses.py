@@ -288,3 +288,28 @@ def test_encoder_steps_do_not_move_the_old_policy(setup):
     assert float(kl(params, False)) < 1e-7
     assert float(kl(moved, False)) < 1e-7          # the estimator's step is invisible to PPO
     assert float(kl(moved, True)) > 1e-5           # ... unless the encoder is part of the policy
+
+
+@pytest.mark.parametrize("precision", [None, "highest", "BF16_BF16_F32"])
+def test_matmul_precision_reaches_every_dense_layer(precision):
+    """NetworkConfig.matmul_precision is passed to every matmul of the four networks (read off the
+    jaxprs: each dot_general carries it), and None leaves JAX's default (that of a plain jnp.dot)."""
+    cfg = NetworkConfig(encoder_hidden=(8,), decoder_hidden=(8,), actor_hidden=(8, 8), critic_hidden=(8,),
+                        latent_dim=4, matmul_precision=precision)
+    nets = make_networks(cfg, obs_size=5, privileged_size=3, history_len=2, action_size=3)
+    # parameters from the default networks (a dot-algorithm preset may not run on the CPU; tracing does)
+    params = init_params(make_networks(dataclasses.replace(cfg, matmul_precision=None), 5, 3, 2, 3), jax.random.PRNGKey(0))
+    calls = {"encoder": jnp.zeros((2, 5)), "decoder": jnp.zeros((4,)), "actor": jnp.zeros((4 + 3 + 5,)),
+             "critic": jnp.zeros((8,))}
+    dots = []
+    for name, x in calls.items():
+        jaxpr = jax.make_jaxpr(getattr(nets, name).apply)(params[name], x)
+        dots += [e.params["precision"] for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
+    # encoder: 1 hidden + 4 heads; decoder: 1 + out; actor: 2 + mean; critic: 1 + value
+    assert len(dots) == 5 + 2 + 3 + 2
+    if precision is None:  # whatever a plain jnp.dot gets under the same config (conftest sets 'highest')
+        ref = [e.params["precision"] for e in jax.make_jaxpr(jnp.dot)(jnp.zeros((2, 3)), jnp.zeros((3,))).jaxpr.eqns
+               if e.primitive.name == "dot_general"][0]
+        assert all(d == ref for d in dots), (dots, ref)
+    else:
+        assert all(d is not None and precision.lower() in str(d).lower() for d in dots), dots

@@ -289,3 +289,22 @@ def test_config_override():
                      ("randomization.friction=(1.0, 0.3)", "min"), ("kp", "NAME=VALUE")):
         with pytest.raises(ValueError, match=msg):
             override(EnvConfig(), [bad])
+
+
+def test_assign_fields_on_train_config():
+    """The benchmark's --train-cfg: dotted assignments on any frozen dataclass, the same as
+    dataclasses.replace by hand; wrong names and types refused with the name in the message."""
+    import dataclasses
+
+    from omega.agents.config import TrainConfig
+    from omega.physics.config import assign_fields
+
+    base = TrainConfig(num_envs=64)
+    got = assign_fields(base, ["ppo.num_epochs=1", "network.matmul_precision=BF16_BF16_F32", "num_steps=12"])
+    want = dataclasses.replace(base, num_steps=12, ppo=dataclasses.replace(base.ppo, num_epochs=1),
+                               network=dataclasses.replace(base.network, matmul_precision="BF16_BF16_F32"))
+    assert got == want
+    for bad, msg in (("ppo.num_epoch=1", "no field"), ("ppo.num_epochs=many", "int"), ("ppo=1", "group"),
+                     ("network.actor_hidden=(64,)", "needs 3"), ("num_steps", "NAME=VALUE")):
+        with pytest.raises(ValueError, match=msg):
+            assign_fields(base, [bad])

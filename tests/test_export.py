@@ -255,3 +255,86 @@ def test_gpu_trained_policy_outlives_the_nominal_hold():
         out[name] = np.asarray(f(info["params"], info["obs_stats"], info["variant"], cmd, per, keys)["survival_time_s"])
     assert np.all(out["policy"] >= 6.0 - 1e-6), out
     assert np.all(out["hold"] < 6.0), out
+
+
+def test_evaluator_speed_errors_match_the_trace():
+    """omega.evaluation's two speed errors against numpy on the recorded per-step trace of the same
+    episode (GPU-trained policy, 0.2 m/s, T = 0.38 s = 19 control steps, 300 steps): the
+    instantaneous error over the steps alive, and the error of each whole one-period window's
+    mean velocity (15 windows; the last 15 steps are no whole window)."""
+    from pathlib import Path
+
+    import jax
+    import jax.numpy as jnp
+
+    from omega.api import load_policy
+    from omega.evaluation import make_evaluator
+    from omega.physics.config import EnvConfig, PushConfig
+    from omega.physics.env import HopperEnv
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
+    _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
+    env = HopperEnv(EnvConfig(episode_length_s=7.0, push=PushConfig(random_interval_s=0.0)))
+    cmd = np.array([0.2, 0.0])
+    ev = jax.jit(make_evaluator(env, info["policy"], 300, record=True))
+    out = ev(info["params"], info["obs_stats"], info["variant"], jnp.asarray(cmd, jnp.float32), jnp.float32(0.38),
+             jax.random.PRNGKey(3))
+    v = np.asarray(out["trace"]["base_lin_vel"])[:, :2].astype(np.float64)
+    alive = np.asarray(out["trace"]["alive"]) > 0
+    assert alive.all()  # this policy survives 6 s (test above), so every window counts
+    inst = np.mean(np.linalg.norm(v - cmd, axis=1))
+    windows = v[:15 * 19].reshape(15, 19, 2).mean(axis=1)
+    per = np.mean(np.linalg.norm(windows - cmd, axis=1))
+    np.testing.assert_allclose(float(out["speed_error"]), inst, rtol=1e-4)
+    np.testing.assert_allclose(float(out["period_speed_error"]), per, rtol=1e-4)
+    assert per < inst  # averaging over a cycle removes the within-hop swing
+
+
+@pytest.mark.parametrize("name, iteration", [("ablation_gpu_proposed_seed0.npz", 850), ("ablation_gpu_pf_proposed_seed0.npz", 400),
+                                             ("ablation_gpu_w3_proposed_seed0.npz", 400), ("joint_target_gpu.npz", 1700),
+                                             ("parallel_sim_gpu.npz", 750)])
+def test_docs_policies_load(name, iteration):
+    """Every policy file that docs/results.md cites loads as the paper preset's networks, holds the
+    proposed variant's mask and the PPO iteration the docs give."""
+    from pathlib import Path
+
+    from omega.agents.variants import VARIANTS
+    from omega.api import load_policy
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / name
+    _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
+    assert info["iteration"] == iteration
+    np.testing.assert_array_equal(np.asarray(info["variant"]), VARIANTS["proposed"])
+
+
+def test_eval_only_state_from_a_policies_file(tmp_path):
+    """experiments.ablation --eval-only without checkpoints: state_from_policies puts each run's
+    saved params, observation statistics, variant and iteration into the sweep state in run
+    order (two runs of different variants, saved by save_policies, read back into a state
+    initialised from other seeds)."""
+    import jax
+
+    from experiments.ablation import state_from_policies
+    from experiments.common import init_sweep
+    from omega.agents.config import TrainConfig
+    from omega.agents.train import make_trainer
+    from omega.api import save_policies
+    from omega.physics.config import EnvConfig
+    from omega.physics.env import HopperEnv
+
+    trainer = make_trainer(TrainConfig(num_envs=2, num_steps=4), HopperEnv(EnvConfig()))
+    runs = [("proposed", 0), ("latent_only", 0)]
+    saved = init_sweep(trainer, runs, base_seed=7)
+    saved = saved.replace(iteration=saved.iteration + np.array([3, 5], np.int32))
+    save_policies(tmp_path / "policies.npz", saved)
+    fresh = init_sweep(trainer, runs, base_seed=0)
+    got = state_from_policies(fresh, tmp_path / "policies.npz", runs, "cpu")
+    for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(saved.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(got.obs_stats.mean["state"]), np.asarray(saved.obs_stats.mean["state"]))
+    np.testing.assert_array_equal(np.asarray(got.variant), np.asarray(saved.variant))
+    np.testing.assert_array_equal(np.asarray(got.iteration), [3, 5])
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))  # (the fresh state really was different)
+               for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(saved.params)))
+    with pytest.raises(SystemExit, match="does not hold run"):
+        state_from_policies(fresh, tmp_path / "policies.npz", [("proposed", 0), ("proposed", 1)], "cpu")

@@ -1,5 +1,6 @@
 """experiments.reward_audit's bookkeeping, checked against sums computed independently from the
-per-step trace of the same episode (the env's own step reward, contact and failure flags)."""
+per-step trace of the same episode (the env's own step reward, contact and failure flags), and
+the env's off-schedule contact term against the contact and phase traces."""
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,7 @@ from experiments.reward_audit import audit_env, make_rollout
 
 
 def test_audit_sums_match_the_episode_trace():
-    env = audit_env(seconds=2.0)
+    env = audit_env(seconds=2.0, assignments=["rewards.weights.off_schedule_contact=-1"])
     steps = 100
     pump = lambda obs, half, g: jnp.full(3, g[1]) + g[0] * jnp.sin(half + g[2])  # noqa: E731
     run = jax.jit(jax.vmap(make_rollout(env, steps, pump, record=True), in_axes=(None, 0)))
@@ -26,6 +27,14 @@ def test_audit_sums_match_the_episode_trace():
         c = np.concatenate([[1.0], tr["contact"][:n_alive]])  # episodes start "in contact", as omega.evaluation
         tds = np.flatnonzero((c[1:] > 0) & (c[:-1] <= 0)) + 1  # touchdown steps (1-based times)
         assert res["hops"][i] == max(len(tds) - 1, 0)
+        # off-schedule contact changes: a touchdown while φ > 0 or a lift-off while φ < 0 (the
+        # episode starts in the air: contact 0 before the first step), weight −1 per event
+        assert tr["contact"][0] == 0.0
+        prev = np.concatenate([[0.0], tr["contact"][:-1]])
+        wrong = ((tr["contact"] > prev) & (tr["phase"] > 0)) | ((tr["contact"] < prev) & (tr["phase"] < 0))
+        events = int(wrong[:paid].sum())
+        np.testing.assert_allclose(res["rates"]["off_schedule_contact"][i] * max(n_alive, 1) * dt, -events, atol=1e-5)
         if len(tds) > 1:
             np.testing.assert_allclose(res["hop_period_s"][i], np.mean(np.diff(tds)) * dt, rtol=1e-5)
     assert res["hops"][0] >= 2 and res["hops"][1] == 0  # the pump hops; the hold lands once and stands
+    assert res["rates"]["off_schedule_contact"][0] < 0  # this pump is not phase-locked to the schedule

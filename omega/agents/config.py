@@ -30,6 +30,11 @@ class NetworkConfig:
         initial policy mean is ~0 = the env's nominal pose).
       critic_out_init_scale: orthogonal init gain of the value layer.
       head_init_scale: orthogonal init gain of the encoder heads and decoder output.
+      matmul_precision: precision of the networks' matmuls (flax ``Dense(precision=...)``):
+        None = JAX's default for float32 (exact float32 on the CPU, TF32 tensor cores on
+        Ampere/Hopper GPUs), or a ``jax.lax.Precision`` name / dot-algorithm preset such as
+        'highest' (true float32), 'tensorfloat32', 'bfloat16' or 'BF16_BF16_F32'. Parameters and
+        activations stay float32 either way; the physics is not affected.
     """
 
     encoder_hidden: Tuple[int, ...] = (256, 128)
@@ -43,6 +48,7 @@ class NetworkConfig:
     actor_out_init_scale: float = 0.01
     critic_out_init_scale: float = 1.0
     head_init_scale: float = 1.0
+    matmul_precision: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)

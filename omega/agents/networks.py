@@ -31,9 +31,9 @@ def activation_fn(name: str) -> Callable[[jax.Array], jax.Array]:
     return fn
 
 
-def _dense(features: int, scale: float, name: str | None = None) -> nn.Dense:
+def _dense(features: int, scale: float, name: str | None = None, precision: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale),
-                    bias_init=nn.initializers.zeros, name=name)
+                    bias_init=nn.initializers.zeros, precision=precision, name=name)
 
 
 class MLP(nn.Module):
@@ -42,12 +42,13 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     activation: str
     init_scale: float
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = activation_fn(self.activation)
         for i, h in enumerate(self.hidden):
-            x = act(_dense(h, self.init_scale, name=f"dense_{i}")(x))
+            x = act(_dense(h, self.init_scale, f"dense_{i}", self.precision)(x))
         return x
 
 
@@ -70,12 +71,12 @@ class Encoder(nn.Module):
     def __call__(self, history: jax.Array) -> EncoderOutput:
         c = self.config
         x = history.reshape(history.shape[:-2] + (-1,))
-        x = MLP(c.encoder_hidden, c.activation, c.hidden_init_scale, name="trunk")(x)
+        x = MLP(c.encoder_hidden, c.activation, c.hidden_init_scale, c.matmul_precision, name="trunk")(x)
         return EncoderOutput(
-            latent_mean=_dense(c.latent_dim, c.head_init_scale, "latent_mean")(x),
-            latent_logvar=_dense(c.latent_dim, c.head_init_scale, "latent_logvar")(x),
-            velocity=_dense(VELOCITY_SIZE, c.head_init_scale, "velocity")(x),
-            contact_logit=_dense(1, c.head_init_scale, "contact")(x)[..., 0],
+            latent_mean=_dense(c.latent_dim, c.head_init_scale, "latent_mean", c.matmul_precision)(x),
+            latent_logvar=_dense(c.latent_dim, c.head_init_scale, "latent_logvar", c.matmul_precision)(x),
+            velocity=_dense(VELOCITY_SIZE, c.head_init_scale, "velocity", c.matmul_precision)(x),
+            contact_logit=_dense(1, c.head_init_scale, "contact", c.matmul_precision)(x)[..., 0],
         )
 
 
@@ -88,8 +89,8 @@ class Decoder(nn.Module):
     @nn.compact
     def __call__(self, latent: jax.Array) -> jax.Array:
         c = self.config
-        x = MLP(c.decoder_hidden, c.activation, c.hidden_init_scale, name="trunk")(latent)
-        return _dense(self.obs_size, c.head_init_scale, "out")(x)
+        x = MLP(c.decoder_hidden, c.activation, c.hidden_init_scale, c.matmul_precision, name="trunk")(latent)
+        return _dense(self.obs_size, c.head_init_scale, "out", c.matmul_precision)(x)
 
 
 class Actor(nn.Module):
@@ -101,8 +102,8 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, actor_input: jax.Array):
         c = self.config
-        x = MLP(c.actor_hidden, c.activation, c.hidden_init_scale, name="trunk")(actor_input)
-        mean = _dense(self.action_size, c.actor_out_init_scale, "mean")(x)
+        x = MLP(c.actor_hidden, c.activation, c.hidden_init_scale, c.matmul_precision, name="trunk")(actor_input)
+        mean = _dense(self.action_size, c.actor_out_init_scale, "mean", c.matmul_precision)(x)
         log_std = self.param("log_std", nn.initializers.constant(c.init_log_std),
                              (self.action_size,))
         return mean, jnp.broadcast_to(log_std, mean.shape)
@@ -116,8 +117,8 @@ class Critic(nn.Module):
     @nn.compact
     def __call__(self, privileged_state: jax.Array) -> jax.Array:
         c = self.config
-        x = MLP(c.critic_hidden, c.activation, c.hidden_init_scale, name="trunk")(privileged_state)
-        return _dense(1, c.critic_out_init_scale, "value")(x)[..., 0]
+        x = MLP(c.critic_hidden, c.activation, c.hidden_init_scale, c.matmul_precision, name="trunk")(privileged_state)
+        return _dense(1, c.critic_out_init_scale, "value", c.matmul_precision)(x)[..., 0]
 
 
 class Networks(NamedTuple):

@@ -15,8 +15,10 @@ from omega.physics.terrain import TerrainConfig
 REWARD_TERMS = (
     "tracking_lin_vel", "tracking_yaw_rate", "stance_contact", "swing_no_contact", "swing_clearance",
     "orientation", "base_height", "ang_vel_xy", "lin_vel_z", "torque", "action_rate",
-    "joint_limit", "termination", "alive",
+    "joint_limit", "termination", "alive", "off_schedule_contact",
 )
+# Terms counted per event (once per step they happen), not as rates scaled by the control step.
+EVENT_TERMS = ("termination", "off_schedule_contact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,9 +29,13 @@ class RewardConfig:
     weights: tuple = (
         ("tracking_lin_vel", 2.0),   # exp(−|v_xy − v_cmd|² / σ²)
         ("tracking_yaw_rate", 0.5),  # exp(−ω_z² / σ_ω²): hold heading
-        ("stance_contact", 1.0),     # contact while φ < 0
-        ("swing_no_contact", 1.0),   # no contact while φ > 0
-        ("swing_clearance", 1.0),    # min(clearance, target)/target while φ > 0
+        # The three phase-schedule terms: chosen 3.0 (first choice 1.0). With 1.0 the GPU policies
+        # shuffled (flight in 13-16 % of cycles); the reward audit found the best phase-locked hop
+        # only +14 % above that shuffle per second alive, +44 % with 3.0; trained with 3.0 (H100,
+        # 2026-12-16, same budget) the policy flew in 99.6 % of cycles (docs/results.md).
+        ("stance_contact", 3.0),     # contact while φ < 0
+        ("swing_no_contact", 3.0),   # no contact while φ > 0
+        ("swing_clearance", 3.0),    # min(clearance, target)/target while φ > 0
         ("orientation", -5.0),       # roll² + pitch² [rad²]
         ("base_height", -2.0),       # (h − h_target)² during stance half only [m²]
         ("ang_vel_xy", -0.05),       # ω_x² + ω_y² [rad²/s²]
@@ -39,6 +45,10 @@ class RewardConfig:
         ("joint_limit", -2.0),       # Σ violation of the soft motor range [rad]
         ("termination", -20.0),      # 1 on a failure (not on a timeout); not scaled by dt
         ("alive", 0.5),              # 1 each step
+        # 1 for a touchdown in the swing half or a lift-off in the stance half; not scaled by dt.
+        # Chosen 0 (off) until trained with: small fast hops that ignore the phase clock make
+        # several such events per cycle, a hop on the schedule none (experiments.reward_audit).
+        ("off_schedule_contact", 0.0),
     )
     tracking_sigma: float = 0.25  # [m/s] chosen
     yaw_rate_sigma: float = 0.5  # [rad/s] chosen
@@ -185,6 +195,33 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     return cfg
 
 
+def parse_assignment(item: str, option: str = "--env"):
+    """``"dotted.name=value"`` -> (["dotted", "name"], value): ``value`` is a Python literal
+    (``0.5``, ``(0.2, 1.0)``, ``True``; a list becomes a tuple; a bare word is a string)."""
+    import ast
+
+    if "=" not in item:
+        raise ValueError(f"{option} expects NAME=VALUE, got {item!r}")
+    name, text = (x.strip() for x in item.split("=", 1))
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text
+    if isinstance(value, list):
+        value = tuple(value)
+    return name.split("."), value
+
+
+def assign_fields(obj, assignments, option: str = "--set"):
+    """A copy of the (nested, frozen) dataclass ``obj`` with ``"dotted.name=value"`` assignments
+    applied, each checked against the field's type (e.g. a ``TrainConfig`` with
+    ``ppo.num_epochs=1``). Raises ValueError naming the bad part."""
+    for item in assignments or ():
+        parts, value = parse_assignment(item, option)
+        obj = _set_path(obj, parts, value, ".".join(parts))
+    return obj
+
+
 def override(cfg: EnvConfig, assignments) -> EnvConfig:
     """A copy of ``cfg`` with ``"dotted.name=value"`` assignments applied (the experiments'
     ``--env`` option), validated.
@@ -194,19 +231,9 @@ def override(cfg: EnvConfig, assignments) -> EnvConfig:
     Examples: ``rewards.weights.alive=1.0``, ``randomization.friction=(0.3,1.0)``,
     ``low_level=serial_pd``, ``push.random_interval_s=0``. Raises ValueError naming the bad part.
     """
-    import ast
-
     for item in assignments or ():
-        if "=" not in item:
-            raise ValueError(f"--env expects NAME=VALUE, got {item!r}")
-        name, text = (x.strip() for x in item.split("=", 1))
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        if isinstance(value, list):
-            value = tuple(value)
-        parts = name.split(".")
+        parts, value = parse_assignment(item)
+        name = ".".join(parts)
         if parts[:2] == ["rewards", "weights"] and len(parts) == 3:
             if parts[2] not in REWARD_TERMS:
                 raise ValueError(f"unknown reward term {parts[2]!r}; known: {REWARD_TERMS}")

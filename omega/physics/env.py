@@ -30,7 +30,7 @@ from omega.kin.geometry import DEFAULT_LEG
 from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
 from omega.physics import robot as rb
-from omega.physics.config import EnvConfig, validate
+from omega.physics.config import EVENT_TERMS, EnvConfig, validate
 from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
 
@@ -469,9 +469,12 @@ class HopperEnv:
             "joint_limit": limit_violation,
             "termination": failure_f,
             "alive": jnp.float32(1.0),
+            # contact changes on the wrong side of the schedule (the previous step's contact is in info)
+            "off_schedule_contact": swing * jax.nn.relu(ex["contact"] - state.info["contact"])
+            + stance * jax.nn.relu(state.info["contact"] - ex["contact"]),
         }
         contrib = {
-            n: self._w[n] * (v if n == "termination" else v * cfg.control_dt) for n, v in terms.items() if n in self._w
+            n: self._w[n] * (v if n in EVENT_TERMS else v * cfg.control_dt) for n, v in terms.items() if n in self._w
         }
         reward = sum(contrib.values())
         reward = jnp.where(finite & jnp.isfinite(reward), reward, 0.0)
