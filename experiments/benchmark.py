@@ -248,8 +248,12 @@ def main(argv=None):
 
     specs = [""] + list(a.train_cfg)
     if "rollout" in only:
-        for spec in specs:  # a change of PPO alone leaves the rollout as it is
-            if not spec or "network." in spec or "num_steps" in spec:
+        seen = set()
+        for spec in specs:  # one row per distinct rollout: a change of PPO alone leaves it as it is
+            c = train_cfg(a.train_envs, a.train_iterations, spec)
+            what = (c.network, c.num_steps, c.normalize_observations, c.obs_clip)
+            if what not in seen:
+                seen.add(what)
                 add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec)))
     if "train" in only:
         for runs in sorted({1, a.sweep}):

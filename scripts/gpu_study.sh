@@ -60,16 +60,19 @@ case "$PHASE" in
     MIN_A=$(python -c "print(max(1.0, ($(left) - ${EVAL_RESERVE:-120}) / 60))")
     MIN_B=$(python -c "print(max(1.0, ($(left) - 45) / 60))")
     log "combo: ablation (${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048}) for $MIN_A min + eval, ps for $MIN_B min"
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=${COMBO_ALT:+0.3}; : ${XLA_PYTHON_CLIENT_MEM_FRACTION:=0.45}
+    combo_ablation() {  # OUT_DIR [EXTRA ARGS...]: train + evaluate + plot into OUT_DIR, log OUT_DIR.log
+      local out=$1; shift
+      python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
+        "$@" --out "$out" --train-minutes "$MIN_A" 2>&1 | quiet > "$out.log"
+      python -m experiments.plot_training "$out" --seeds 2 2>&1 | quiet >> "$out.log"
+    }
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
     if [ -n "${COMBO_ALT:-}" ]; then  # a third process: the same ablation with other --env settings
+      export XLA_PYTHON_CLIENT_MEM_FRACTION=0.3
       log "combo: + the same ablation with $COMBO_ALT into runs/ablation_alt"
-      ( python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
-          $COMBO_ALT --out runs/ablation_alt --train-minutes "$MIN_A" 2>&1 | quiet > runs/ablation_alt.log
-        python -m experiments.plot_training runs/ablation_alt --seeds 2 2>&1 | quiet >> runs/ablation_alt.log ) &
+      combo_ablation runs/ablation_alt $COMBO_ALT &
     fi
-    ( python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
-        --out runs/ablation_paper --train-minutes "$MIN_A" 2>&1 | quiet > runs/ablation_paper.log
-      python -m experiments.plot_training runs/ablation_paper --seeds 2 2>&1 | quiet >> runs/ablation_paper.log ) &
+    combo_ablation runs/ablation_paper &
     if [ "${COMBO_PS:-1}" != 0 ]; then
       python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
         --out runs/transfer --train-minutes "$MIN_B" 2>&1 | quiet > runs/transfer_ps.log &
