@@ -15,8 +15,9 @@
 #             ps training, both until the deadline (the ablation keeps EVAL_RESERVE for its
 #             evaluation). For a session with time for one call only. COMBO_ALT="--env NAME=VALUE ..." adds a
 #             third process: the same ablation with those settings (runs/ablation_alt), and gives
-#             each process 30 % of the card's memory (2026-12-16: COMBO_ALT with the phase weights
-#             x3, which became the default). COMBO_PS=0 leaves out the ps training.
+#             each process 30 % of the card's memory when three run (2026-12-16: COMBO_ALT with the phase weights
+#             x3, which became the default). COMBO_ALT_ABL_ARGS gives the third process its own size
+#             (default: COMBO_ABL_ARGS). COMBO_PS=0 leaves out the ps training.
 #   bench     experiments.benchmark (env, rollout, train and its splits: 1 epoch, bf16 / f32 matmuls) and brax's PPO.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
@@ -60,19 +61,20 @@ case "$PHASE" in
     MIN_A=$(python -c "print(max(1.0, ($(left) - ${EVAL_RESERVE:-120}) / 60))")
     MIN_B=$(python -c "print(max(1.0, ($(left) - 45) / 60))")
     log "combo: ablation (${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048}) for $MIN_A min + eval, ps for $MIN_B min"
-    combo_ablation() {  # OUT_DIR [EXTRA ARGS...]: train + evaluate + plot into OUT_DIR, log OUT_DIR.log
-      local out=$1; shift
-      python -m experiments.ablation --preset paper ${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048} --chunks 40 \
-        "$@" --out "$out" --train-minutes "$MIN_A" 2>&1 | quiet > "$out.log"
+    combo_ablation() {  # OUT_DIR ABLATION_ARGS [EXTRA ARGS...]: train + evaluate + plot into OUT_DIR, log OUT_DIR.log
+      local out=$1 args=$2; shift 2
+      python -m experiments.ablation --preset paper $args --chunks 40 "$@" --out "$out" --train-minutes "$MIN_A" 2>&1 | quiet > "$out.log"
       python -m experiments.plot_training "$out" --seeds 2 2>&1 | quiet >> "$out.log"
     }
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
-    if [ -n "${COMBO_ALT:-}" ]; then  # a third process: the same ablation with other --env settings
-      export XLA_PYTHON_CLIENT_MEM_FRACTION=0.3
+    ABL=${COMBO_ABL_ARGS---variants proposed --seeds 2 --envs 2048}
+    NPROC=$(( 1 + ${COMBO_PS:-1} + $( [ -n "${COMBO_ALT:-}" ] && echo 1 || echo 0 ) ))
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$( [ "$NPROC" -ge 3 ] && echo 0.3 || echo 0.45 )  # of the card, per process
+    log "combo: $NPROC processes, memory fraction $XLA_PYTHON_CLIENT_MEM_FRACTION each"
+    if [ -n "${COMBO_ALT:-}" ]; then  # another process: the same ablation with other --env settings
       log "combo: + the same ablation with $COMBO_ALT into runs/ablation_alt"
-      combo_ablation runs/ablation_alt $COMBO_ALT &
+      combo_ablation runs/ablation_alt "${COMBO_ALT_ABL_ARGS-$ABL}" $COMBO_ALT &
     fi
-    combo_ablation runs/ablation_paper &
+    combo_ablation runs/ablation_paper "$ABL" &
     if [ "${COMBO_PS:-1}" != 0 ]; then
       python -m experiments.transfer --train-parallel-sim --train-only --preset paper --envs ${PS_ENVS:-2048} --chunks 40 \
         --out runs/transfer --train-minutes "$MIN_B" 2>&1 | quiet > runs/transfer_ps.log &
