@@ -251,7 +251,7 @@ def main(argv=None):
         seen = set()
         for spec in specs:  # one row per distinct rollout: a change of PPO alone leaves it as it is
             c = train_cfg(a.train_envs, a.train_iterations, spec)
-            what = (c.network, c.num_steps, c.normalize_observations, c.obs_clip)
+            what = (c.network, c.num_steps, c.normalize_observations, c.obs_clip, c.value_pass)
             if what not in seen:
                 seen.add(what)
                 add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec)))

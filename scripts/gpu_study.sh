@@ -18,7 +18,9 @@
 #             each process 30 % of the card's memory when three run (2026-12-16: COMBO_ALT with the phase weights
 #             x3, which became the default). COMBO_ALT_ABL_ARGS gives the third process its own size
 #             (default: COMBO_ABL_ARGS). COMBO_PS=0 leaves out the ps training.
-#   bench     experiments.benchmark (env, rollout, train and its splits: 1 epoch, bf16 / f32 matmuls) and brax's PPO.
+#   bench     experiments.benchmark (env, rollout, train and its splits: the critic inside the env loop, 1 epoch,
+#             bf16 matmuls) and brax's PPO
+#             (2026-12-16 with float32 matmuls too: the benchmark's share of 510 s ended before its train row).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
@@ -85,8 +87,8 @@ case "$PHASE" in
   bench)
     log "benchmark"
     timeout $(( $(left) - 200 )) python -m experiments.benchmark --only env,rollout,train --env-batch ${BENCH_ENV_BATCH:-4096,61440} \
-      --train-envs 4096 --sweep 15 --train-cfg ppo.num_epochs=1 --train-cfg network.matmul_precision=BF16_BF16_F32 \
-      --train-cfg network.matmul_precision=highest --out runs/benchmark.json 2>&1 | quiet | tee runs/benchmark.log
+      --train-envs 4096 --sweep 15 --train-cfg value_pass=per_step --train-cfg ppo.num_epochs=1 \
+      --train-cfg network.matmul_precision=BF16_BF16_F32 --out runs/benchmark.json 2>&1 | quiet | tee runs/benchmark.log
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;

@@ -7,7 +7,7 @@ from experiments.perturbation import recovery_time
 
 def test_recovery_time_on_a_synthetic_push():
     dt, period, push = 0.02, 0.4, 5.7
-    t = np.arange(1, 501) * dt  # 10 s
+    t = np.arange(1, 601) * dt  # 12 s
     rng = np.random.default_rng(0)
     speed_err = 0.02 + 0.005 * rng.standard_normal(t.size) ** 2
     sched_err = np.zeros(t.size)
@@ -19,9 +19,20 @@ def test_recovery_time_on_a_synthetic_push():
     # recovery is declared at the end of the first clean period after the disturbance
     # declared at the end of the first whole clean period: within two periods of the true end
     assert 1.6 + 1e-9 < rec <= 1.6 + 2 * period + 1e-9
+    assert recovery_time(t, speed_err, sched_err, period, push, hold_s=None) == rec  # nothing else happens later
     # a fall (alive drops to 0 and stays) is never a recovery
     alive = (t < 6.5).astype(float)
     assert np.isnan(recovery_time(t, speed_err, sched_err, period, push, alive))
+    assert np.isnan(recovery_time(t, speed_err, sched_err, period, push, alive, hold_s=None))
+    # one excursion 4.3 s after the disturbance (the last period of the trace, no push there):
+    # the 2 s hold window has ended before it, the strict definition never sees a clean tail
+    late = speed_err.copy()
+    late[t > 11.6] += 0.3
+    assert recovery_time(t, late, sched_err, period, push) == rec
+    assert np.isnan(recovery_time(t, late, sched_err, period, push, hold_s=None))
+    # a hold window longer than what is left of the trace is cut at its end
+    assert recovery_time(t, speed_err, sched_err, period, push, hold_s=5.0) == rec
+    assert np.isnan(recovery_time(t, late, sched_err, period, push, hold_s=5.0))
 
 
 def test_plot_training_reads_a_sweep(tmp_path):

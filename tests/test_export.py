@@ -290,21 +290,23 @@ def test_evaluator_speed_errors_match_the_trace():
     assert per < inst  # averaging over a cycle removes the within-hop swing
 
 
-@pytest.mark.parametrize("name, iteration", [("ablation_gpu_proposed_seed0.npz", 850), ("ablation_gpu_pf_proposed_seed0.npz", 400),
-                                             ("ablation_gpu_w3_proposed_seed0.npz", 400), ("joint_target_gpu.npz", 1700),
-                                             ("parallel_sim_gpu.npz", 750)])
-def test_docs_policies_load(name, iteration):
+@pytest.mark.parametrize("name, iteration, variant", [
+    ("ablation_gpu_proposed_seed0.npz", 850, "proposed"), ("ablation_gpu_pf_proposed_seed0.npz", 400, "proposed"),
+    ("ablation_gpu_w3_proposed_seed0.npz", 400, "proposed"), ("joint_target_gpu.npz", 1700, "proposed"),
+    ("parallel_sim_gpu.npz", 750, "proposed"), ("ablation_gpu_osc_ft_proposed_seed0.npz", 1650, "proposed"),
+    ("ablation_gpu_osc_ft_estimation_only_seed0.npz", 1650, "estimation_only")])
+def test_docs_policies_load(name, iteration, variant):
     """Every policy file that docs/results.md cites loads as the paper preset's networks, holds the
-    proposed variant's mask and the PPO iteration the docs give."""
+    mask of the variant the docs name and the PPO iteration they give."""
     from pathlib import Path
 
     from omega.agents.variants import VARIANTS
     from omega.api import load_policy
 
     path = Path(__file__).resolve().parents[1] / "docs" / "policies" / name
-    _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
+    _, info = load_policy(str(path), run=(variant, 0), preset="paper")
     assert info["iteration"] == iteration
-    np.testing.assert_array_equal(np.asarray(info["variant"]), VARIANTS["proposed"])
+    np.testing.assert_array_equal(np.asarray(info["variant"]), VARIANTS[variant])
 
 
 def test_eval_only_state_from_a_policies_file(tmp_path):

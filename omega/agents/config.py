@@ -137,6 +137,10 @@ class TrainConfig:
       normalize_observations: keep running mean/std (brax running_statistics, Welford) of
         o_t and of the privileged state; the history uses o_t's statistics.
       obs_clip: clip of normalised observations (None = no clip).
+      value_pass: where the rollout evaluates the critic (V(s_t) and V(s_{t+1})):
+        "after_rollout" (chosen) once over all (num_steps, num_envs) observations after the
+        env loop, "per_step" inside the loop at every step (the first form). Same numbers to
+        float rounding; the first takes two MLP passes off the sequential loop.
       network, ppo, estimator: sub-configs.
     """
 
@@ -146,6 +150,7 @@ class TrainConfig:
     num_chunks: int = 30
     normalize_observations: bool = True
     obs_clip: float | None = 10.0
+    value_pass: str = "after_rollout"
     network: NetworkConfig = NetworkConfig()
     ppo: PPOConfig = PPOConfig()
     estimator: EstimatorConfig = EstimatorConfig()
@@ -166,6 +171,8 @@ class TrainConfig:
             raise ValueError(
                 f"num_envs * num_steps = {self.batch_size} is not divisible by "
                 f"num_minibatches = {self.ppo.num_minibatches}")
+        if self.value_pass not in ("after_rollout", "per_step"):
+            raise ValueError(f"value_pass must be 'after_rollout' or 'per_step', got {self.value_pass!r}")
         if self.ppo.lr_schedule not in ("fixed", "adaptive"):
             raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
         for name in ("num_envs", "num_steps", "iterations_per_chunk", "num_chunks"):

@@ -48,6 +48,7 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
     step_fn = jax.vmap(env.step)
     norm_on = config.normalize_observations
     clip = config.obs_clip
+    per_step_values = config.value_pass == "per_step"
 
     def rollout(params, obs_stats: ObsStats, variant, env_state, tracker: EpisodeTracker, key):
         def one_step(carry, step_key):
@@ -60,8 +61,6 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             mean, log_std, enc = policy_forward(nets, params, n["history"], n["state"], variant)
             action = distributions.sample(step_key, mean, log_std)
             logp = distributions.log_prob(action, mean, log_std)
-            value = nets.critic.apply(params["critic"], n["privileged_state"])
-
             nxt = step_fn(env_state, action)
             done = nxt.done
             final = nxt.info["final_obs"]
@@ -75,7 +74,11 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             nxt_state_n = normalize_leaf(obs_stats, "state", _sanitize(nxt_state), clip, norm_on)
             nxt_priv_n = normalize_leaf(obs_stats, "privileged_state", _sanitize(nxt_priv), clip,
                                         norm_on)
-            next_value = nets.critic.apply(params["critic"], nxt_priv_n)
+            if per_step_values:
+                value = nets.critic.apply(params["critic"], n["privileged_state"])
+                next_value = nets.critic.apply(params["critic"], nxt_priv_n)
+            else:  # filled in after the loop (see value_pass)
+                value = next_value = jnp.zeros_like(reward)
 
             tr = Transition(
                 history=n["history"], state=n["state"], privileged_state=n["privileged_state"],
@@ -97,11 +100,14 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
                 stats["env/" + k] = _sanitize(v)
             tracker = EpisodeTracker(ret=ep_ret * (1.0 - done),
                                      length=(ep_len * (1.0 - done)).astype(jnp.int32))
-            return (nxt, tracker), (tr, stats)
+            return (nxt, tracker), (tr, stats, None if per_step_values else nxt_priv_n)
 
         keys = jax.random.split(key, config.num_steps)
-        (env_state, tracker), (transitions, stats) = jax.lax.scan(
+        (env_state, tracker), (transitions, stats, next_priv) = jax.lax.scan(
             one_step, (env_state, tracker), keys)
+        if not per_step_values:  # one critic pass over all (T, N) rows of s_t and of s_{t+1}
+            both = nets.critic.apply(params["critic"], jnp.stack([transitions.privileged_state, next_priv]))
+            transitions = transitions.replace(value=both[0], next_value=both[1])
         return env_state, tracker, transitions, stats
 
     return rollout

@@ -27,7 +27,10 @@ class RewardConfig:
     the paper names the three groups — tracking, phase schedule, auxiliary — but not values)."""
 
     weights: tuple = (
-        ("tracking_lin_vel", 2.0),   # exp(−|v_xy − v_cmd|² / σ²)
+        # exp(−|v_xy − v_cmd|² / σ²). Chosen 2.0 for training from scratch; raised to 6.0 for a
+        # second stage after the hop has locked to the clock, the speed error fell 0.21 → 0.16 m/s
+        # in 300 it. (docs/results.md); 6.0 from the start is untried.
+        ("tracking_lin_vel", 2.0),
         ("tracking_yaw_rate", 0.5),  # exp(−ω_z² / σ_ω²): hold heading
         # The three phase-schedule terms: chosen 3.0 (first choice 1.0). With 1.0 the GPU policies
         # shuffled (flight in 13-16 % of cycles); the reward audit found the best phase-locked hop
@@ -46,9 +49,11 @@ class RewardConfig:
         ("termination", -20.0),      # 1 on a failure (not on a timeout); not scaled by dt
         ("alive", 0.5),              # 1 each step
         # 1 for a touchdown in the swing half or a lift-off in the stance half; not scaled by dt.
-        # Chosen 0 (off) until trained with: small fast hops that ignore the phase clock make
-        # several such events per cycle, a hop on the schedule none (experiments.reward_audit).
-        ("off_schedule_contact", 0.0),
+        # Chosen −0.5: small fast hops that ignore the phase clock make several such events per
+        # cycle, a hop on the schedule none (experiments.reward_audit). Without it (0) the GPU
+        # policy hopped at 0.142 s whatever T; with −0.5 (H100, 2026-12-16, 6 runs, 1,350 it.)
+        # its hop period matched T in every cell of the grid, 0.32–0.48 s (docs/results.md).
+        ("off_schedule_contact", -0.5),
     )
     tracking_sigma: float = 0.25  # [m/s] chosen
     yaw_rate_sigma: float = 0.5  # [rad/s] chosen
