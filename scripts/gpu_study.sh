@@ -13,10 +13,10 @@
 #   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
 #             with COMBO_ABL_ARGS (default "--variants proposed --seeds 2 --envs 2048") and the
 #             ps training, both until the deadline (the ablation keeps EVAL_RESERVE for its
-#             evaluation). For a session with time for one call only. COMBO_ALT="--env NAME=VALUE ..." adds a
-#             third process: the same ablation with those settings (runs/ablation_alt), and gives
+#             evaluation). For a session with time for one call only. COMBO_ALT="--env NAME=VALUE ..." adds
+#             another process: the same ablation with those settings (runs/ablation_alt), and gives
 #             each process 30 % of the card's memory when three run (2026-12-16: COMBO_ALT with the phase weights
-#             x3, which became the default). COMBO_ALT_ABL_ARGS gives the third process its own size
+#             x3, which became the default). COMBO_ALT_ABL_ARGS gives that process its own size
 #             (default: COMBO_ABL_ARGS). COMBO_PS=0 leaves out the ps training.
 #   bench     experiments.benchmark (env, rollout, train and its splits: the critic inside the env loop, 1 epoch,
 #             bf16 matmuls) and brax's PPO
