@@ -11,6 +11,12 @@ the first period end after the push from which the periods of the next 2 s stay 
 (``recovery_time_s``). The strict variant (``recovery_time_strict_s``) asks every later period
 of the trace to stay inside: over a 20 s trace it also counts excursions that the gait makes
 without any push (the band holds ~95 % of the pre-push periods), so it is reported next to it.
+
+``--trials N`` (default 8) runs N episodes that differ in their random draws (domain
+randomization, sensor noise, initial state; trial i uses PRNGKey(i)) and reports the median
+recovery time (a trial that never recovers counts as longer than any that does), the fraction of
+trials recovered within the paper's 2.0 s and the survival rate; the figure and ``trace.npz``
+show trial 0.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ PAPER_COMMAND_M_S = (0.2, 0.0)
 PAPER_PERIOD_S = 0.4
 PAPER_PUSH_TIME_S = 5.7
 PAPER_PUSH_M_S = 0.4
+PAPER_RECOVERY_S = 2.0  # the paper's simulation figure: back to the pre-push gait after about 2 s
+DEFAULT_TRIALS = 8  # chosen
+DEFAULT_SECONDS = 20.0  # chosen: tells recoveries up to 12.3 s after the push (10 s tells up to 2.3 s)
 PRE_PUSH_WINDOW_S = 3.0  # chosen: band estimated from the 3 s before the push
 BAND_SIGMAS = 2.0  # chosen
 RECOVERY_HOLD_S = 2.0  # chosen: inside both bands for 2 s (5 periods at T = 0.4 s) counts as recovered
@@ -64,9 +73,10 @@ def pre_push_bands(t, speed_err, sched_err, period, push_t):
 def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: float | None = RECOVERY_HOLD_S):
     """Recovery time [s] after ``push_t`` by the band definition in the module docstring: the
     first period end after the push from which every period ending within ``hold_s`` seconds
-    (``None``: every later period) is inside both bands; near the end of the trace the window is
-    what is left of it. NaN if it never recovers within the trace; a period in which the robot has
-    fallen is never inside the band."""
+    (``None``: every later period) is inside both bands. NaN if it never recovers within the
+    trace, or only where less than ``hold_s`` of trace is left to tell (a 10 s trace with the push
+    at 5.7 s can tell recoveries up to 2.3 s); a period in which the robot has fallen is never
+    inside the band."""
     band_s, band_p = pre_push_bands(t, speed_err, sched_err, period, push_t)
     if not np.isfinite(band_s):
         return float("nan")
@@ -76,10 +86,37 @@ def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: f
     if alive is not None:
         inside &= period_means(t, alive, period)[1] >= 1.0  # alive in every step of the period
     for k in np.where(tt > push_t)[0]:
+        if hold_s is not None and tt[-1] < tt[k] + hold_s - 1e-9:
+            break  # not enough trace left to tell
         later = tt[k:] if hold_s is None else tt[k:][tt[k:] <= tt[k] + hold_s + 1e-9]
         if inside[k:k + len(later)].all():
             return float(tt[k] - push_t)
     return float("nan")
+
+
+def summarize_recoveries(times, target_s: float = PAPER_RECOVERY_S) -> dict:
+    """Median recovery time over trials (NaN = never recovered, ranked after every finite time;
+    the median is NaN when half or more never recovered) and the fractions recovered at all and
+    within ``target_s``."""
+    r = np.asarray(times, dtype=float)
+    ranked = np.sort(np.where(np.isfinite(r), r, np.inf))
+    med = float(np.median(ranked)) if ranked.size else float("nan")
+    return {"median_s": med if np.isfinite(med) else float("nan"),
+            "recovered_fraction": float(np.isfinite(r).mean()),
+            "within_target_fraction": float((np.isfinite(r) & (r <= target_s + 1e-9)).mean()),
+            "target_s": target_s}
+
+
+def trial_recovery(tr: dict) -> dict:
+    """Recovery numbers of one recorded trial (numpy traces of the evaluator)."""
+    t = tr["t"]
+    speed_err = np.abs(tr["base_lin_vel"][:, 0] - PAPER_COMMAND_M_S[0])
+    sched_err = ((tr["phase"] < 0) != (tr["contact"] > 0)).astype(float)
+    args = (t, speed_err, sched_err, PAPER_PERIOD_S, PAPER_PUSH_TIME_S)
+    band_s, band_p = pre_push_bands(*args)
+    return {"recovery_time_s": recovery_time(*args, tr["alive"]),
+            "recovery_time_strict_s": recovery_time(*args, tr["alive"], hold_s=None),
+            "speed_band_m_s": band_s, "schedule_band": band_p}
 
 
 def main(argv=None):
@@ -89,8 +126,13 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0, help="which seed of the proposed variant")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with (network config)")
     p.add_argument("--out", default="runs/perturbation", help="output folder")
-    p.add_argument("--seconds", type=float, default=10.0, help="episode length [s]")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
+                   help="episode length [s]; recoveries are told up to (seconds - 5.7 - 2) s after the push")
+    p.add_argument("--trials", type=int, default=DEFAULT_TRIALS,
+                   help="episodes with different random draws (randomization, noise); the figure shows trial 0")
     a = p.parse_args(argv)
+    if a.trials < 1:
+        raise SystemExit("[perturbation] --trials must be >= 1")
     enable_compilation_cache()
     from omega.api import load_policy
 
@@ -103,25 +145,26 @@ def main(argv=None):
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
-    evaluate = jax.jit(make_evaluator(env, policy, steps, record=True))
-    # The push is along world x; start with yaw 0 so that "forward" is world x.
-    res = evaluate(info["params"], info["obs_stats"], info["variant"], jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), jax.random.PRNGKey(0))
-    tr = {k: np.asarray(v) for k, v in res["trace"].items()}
-    t = tr["t"]
-    speed_err = np.abs(tr["base_lin_vel"][:, 0] - PAPER_COMMAND_M_S[0])
-    stance = tr["phase"] < 0
-    sched_err = (stance != (tr["contact"] > 0)).astype(float)
-    rec = recovery_time(t, speed_err, sched_err, PAPER_PERIOD_S, PAPER_PUSH_TIME_S, tr["alive"])
-    rec_strict = recovery_time(t, speed_err, sched_err, PAPER_PERIOD_S, PAPER_PUSH_TIME_S, tr["alive"], hold_s=None)
-    band_s, band_p = pre_push_bands(t, speed_err, sched_err, PAPER_PERIOD_S, PAPER_PUSH_TIME_S)
+    evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True), in_axes=(None, None, None, None, None, 0)))
+    # The scheduled push is applied along the base's heading (yaw frame), like the command.
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.trials)])
+    res = evaluate(info["params"], info["obs_stats"], info["variant"], jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), keys)
+    traces = {k: np.asarray(v) for k, v in res["trace"].items()}
+    trials = [dict(trial_recovery({k: v[i] for k, v in traces.items()}), survived=bool(res["survived"][i]))
+              for i in range(a.trials)]
+    summary = summarize_recoveries([x["recovery_time_s"] for x in trials])
+    tr = {k: v[0] for k, v in traces.items()}
+    t, stance = tr["t"], tr["phase"] < 0
+    rec, rec_strict = trials[0]["recovery_time_s"], trials[0]["recovery_time_strict_s"]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    survived = bool(res["survived"])
-    write_json(out / "perturbation.json", {"recovery_time_s": rec, "recovery_hold_s": RECOVERY_HOLD_S,
-                                           "recovery_time_strict_s": rec_strict,
-                                           "speed_band_m_s": band_s, "schedule_band": band_p, "survived": survived, "paper_recovery_s": 2.0,
+    survived = float(np.mean([x["survived"] for x in trials]))
+    write_json(out / "perturbation.json", {"recovery_time_median_s": summary["median_s"], "recovered_fraction": summary["recovered_fraction"],
+                                           "recovered_within_paper_fraction": summary["within_target_fraction"],
+                                           "survived_fraction": survived, "paper_recovery_s": PAPER_RECOVERY_S,
+                                           "recovery_hold_s": RECOVERY_HOLD_S, "trials": trials,
                                            "command": PAPER_COMMAND_M_S, "period": PAPER_PERIOD_S, "push_time": PAPER_PUSH_TIME_S,
-                                           "push": PAPER_PUSH_M_S, "checkpoint": meta})
+                                           "push": PAPER_PUSH_M_S, "seconds": a.seconds, "checkpoint": meta})
     np.savez(out / "trace.npz", **tr)
     import matplotlib
 
@@ -146,10 +189,14 @@ def main(argv=None):
         x.axvline(PAPER_PUSH_TIME_S, color="k", ls=":")
         if np.isfinite(rec):
             x.axvline(PAPER_PUSH_TIME_S + rec, color="g", ls=":")
-    fig.suptitle(f"Push +{PAPER_PUSH_M_S} m/s at {PAPER_PUSH_TIME_S} s; recovery {rec:.2f} s "
-                 f"(inside the bands for {RECOVERY_HOLD_S:g} s; for the rest of the trace: {rec_strict:.2f} s; paper ≈ 2.0 s)")
+    fig.suptitle(f"Push +{PAPER_PUSH_M_S} m/s at {PAPER_PUSH_TIME_S} s, trial 0: recovery {rec:.2f} s "
+                 f"(inside the bands for {RECOVERY_HOLD_S:g} s; for the rest of the trace: {rec_strict:.2f} s)\n"
+                 f"{a.trials} trials: median {summary['median_s']:.2f} s, within {PAPER_RECOVERY_S:g} s (paper): "
+                 f"{summary['within_target_fraction']:.0%}, survived {survived:.0%}")
     fig.savefig(out / "perturbation.png", dpi=120, bbox_inches="tight")
-    print(f"[perturbation] survived={survived} recovery_time={rec:.2f} s (strict {rec_strict:.2f} s); wrote {out}/perturbation.png, perturbation.json, trace.npz")
+    print(f"[perturbation] {a.trials} trials: survived {survived:.0%}, recovery median {summary['median_s']:.2f} s, "
+          f"within {PAPER_RECOVERY_S:g} s {summary['within_target_fraction']:.0%}, recovered {summary['recovered_fraction']:.0%}; "
+          f"per trial {[round(x['recovery_time_s'], 2) for x in trials]}; wrote {out}/perturbation.png, perturbation.json, trace.npz")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from experiments.perturbation import recovery_time
+from experiments.perturbation import recovery_time, summarize_recoveries
 
 
 def test_recovery_time_on_a_synthetic_push():
@@ -30,9 +30,20 @@ def test_recovery_time_on_a_synthetic_push():
     late[t > 11.6] += 0.3
     assert recovery_time(t, late, sched_err, period, push) == rec
     assert np.isnan(recovery_time(t, late, sched_err, period, push, hold_s=None))
-    # a hold window longer than what is left of the trace is cut at its end
-    assert recovery_time(t, speed_err, sched_err, period, push, hold_s=5.0) == rec
-    assert np.isnan(recovery_time(t, late, sched_err, period, push, hold_s=5.0))
+    # a hold window longer than what is left of the trace cannot be judged
+    assert np.isnan(recovery_time(t, speed_err, sched_err, period, push, hold_s=5.0))
+    assert recovery_time(t, speed_err, sched_err, period, push, hold_s=4.0) == rec  # ends with the trace
+
+
+def test_recovery_summary_over_trials():
+    """Median with never-recovered trials ranked last, and the fractions, on hand-counted cases."""
+    nan = float("nan")
+    s = summarize_recoveries([0.7, 3.1, nan, 1.5, 2.0], target_s=2.0)
+    assert s["median_s"] == 2.0  # sorted: 0.7, 1.5, 2.0, 3.1, inf
+    assert s["recovered_fraction"] == 0.8 and s["within_target_fraction"] == 0.6
+    # half or more never recover: no finite median (not the median of the ones that did)
+    assert np.isnan(summarize_recoveries([0.5, nan, nan, 1.0])["median_s"])
+    assert summarize_recoveries([0.5, nan, 1.0])["median_s"] == 1.0
 
 
 def test_plot_training_reads_a_sweep(tmp_path):
