@@ -1,7 +1,5 @@
 """Shared test set-up: CPU-safe XLA flags and JAX's persistent compilation cache."""
 
-import os
-
 from omega.utils import cpu_safe_xla_flags, enable_compilation_cache  # noqa: E402
 
 # Batched MJX can deadlock on a 2-core CPU without these flags (see omega.utils).

@@ -127,7 +127,6 @@ def test_reward_term_signs(env, fns):
     for _ in range(30):
         settled = step_nr(settled, jnp.zeros(3))
     p = float(settled.params.period)
-    stance_k = int(0.1 * p / 0.02) + 1000 * 0  # early in a period: stance
     st = step_nr(settled.replace(step_count=jnp.int32(round(3 * p / 0.02))), jnp.zeros(3))
     assert float(st.info["phase"]) < 0 and float(st.info["contact"]) == 1.0
     assert float(st.metrics["stance_contact"]) > 0 and float(st.metrics["swing_no_contact"]) == 0
@@ -213,7 +212,6 @@ def test_terrain_height_matches_mujoco_heightfield():
     ours = np.asarray(env_like.terrain_height(jnp.asarray(xy)))
     geomid = np.zeros(1, np.int32)
     floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
-    group = np.zeros(6, np.uint8)
     for (x, y), h in zip(xy, ours):
         dist = mujoco.mj_ray(model, data, np.array([x, y, 5.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
         assert geomid[0] == floor

@@ -12,7 +12,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from omega.kin import (
-    DEFAULT_LEG,
     DEFAULT_TEMPLATE,
     ParallelLeg,
     check_fk,

@@ -40,7 +40,6 @@ def _child() -> dict:
 
     cpu_safe_xla_flags()
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     enable_compilation_cache()
