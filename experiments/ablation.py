@@ -28,7 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from omega.agents.runner import run_training  # noqa: E402
+from omega.agents.runner import run_stages  # noqa: E402
 from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.api import POLICIES_FILE, save_policies  # noqa: E402
@@ -138,6 +138,21 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
 TIMING_FILE = "timing.jsonl"
 
 
+def parse_env_from(specs, num_chunks: int):
+    """``--env-from CHUNK:NAME=VALUE`` options -> [(chunk, [NAME=VALUE, ...])] sorted by chunk,
+    one entry per distinct chunk; SystemExit for a malformed spec or a chunk outside 1..num_chunks-1."""
+    stages = {}
+    for spec in specs:
+        head, sep, assignment = spec.partition(":")
+        if not sep or not head.strip().isdigit() or "=" not in assignment:
+            raise SystemExit(f"--env-from {spec!r}: expected CHUNK:NAME=VALUE, e.g. 27:rewards.weights.tracking_lin_vel=6.0")
+        c = int(head)
+        if not 0 < c < num_chunks:
+            raise SystemExit(f"--env-from {spec!r}: CHUNK must be in 1..{num_chunks - 1} (chunk 0 is --env; the run has {num_chunks} chunks)")
+        stages.setdefault(c, []).append(assignment.strip())
+    return sorted(stages.items())
+
+
 def _append_timing(out: Path, row: dict) -> None:
     """One line per call of this command: the study's wall time is the sum over calls."""
     with open(out / TIMING_FILE, "a") as f:
@@ -152,6 +167,10 @@ def main(argv=None):
                    help="vmap: all runs in one XLA program; sequential: one run at a time (auto: vmap on GPU, sequential on CPU)")
     p.add_argument("--eval-only", action="store_true", help="skip training; evaluate the latest checkpoint")
     p.add_argument("--train-only", action="store_true", help="train (or resume) and stop before the evaluation")
+    p.add_argument("--env-from", action="append", default=[], metavar="CHUNK:NAME=VALUE",
+                   help="from chunk CHUNK (0-based, > 0) on, train with this EnvConfig setting on top of --env (repeatable; "
+                        "a stage per distinct CHUNK, each keeping the settings of the stages before it), e.g. "
+                        "27:rewards.weights.tracking_lin_vel=6.0 (docs/results.md: raise the tracking weight once the hop is locked)")
     a = p.parse_args(argv)
     enable_compilation_cache()
     preset = resolve(a)
@@ -162,6 +181,7 @@ def main(argv=None):
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = run_list(variants, preset["seeds"])
+    env_from = parse_env_from(a.env_from, preset["num_chunks"])
     t_start = time.perf_counter()
     env = training_env(preset, overrides=a.env)
     tcfg = train_config(preset)
@@ -171,9 +191,14 @@ def main(argv=None):
           f"{preset['num_chunks']} chunks x {tcfg.iterations_per_chunk} iterations, device {jax.devices()[0].device_kind}", flush=True)
     chunk, mode = make_sweep_chunk(trainer, a.sweep)
     print(f"[ablation] sweep mode: {mode}", flush=True)
+    stages, final_env = [(0, chunk)], list(a.env)
+    for start, assignments in env_from:  # later stages: the same networks and state, another env
+        final_env += assignments
+        stages.append((start, make_sweep_chunk(make_trainer(tcfg, training_env(preset, overrides=final_env)), a.sweep)[0]))
+        print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     if not a.eval_only:
-        state, _ = run_training(chunk, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
-                                time_budget_s=time_budget_s(a))
+        state, _ = run_stages(stages, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
+                              time_budget_s=time_budget_s(a))
     else:
         from omega.agents import checkpoint as ckpt
 
@@ -197,7 +222,7 @@ def main(argv=None):
     speeds = CPU_GRID_SPEEDS if a.preset == "cpu" else GRID_SPEEDS
     periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
     print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
-    res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=a.env)
+    res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
     calls = [json.loads(x) for x in (out / TIMING_FILE).read_text().splitlines() if x.strip()]
@@ -237,7 +262,7 @@ def main(argv=None):
     ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
     write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
-                                   "calls": len(calls), "preset": preset, "env_overrides": a.env,
+                                   "calls": len(calls), "preset": preset, "env_overrides": a.env, "env_from": a.env_from,
                                    "iterations_trained": iterations, "env_steps_per_run": env_steps,
                                    "device": jax.devices()[0].device_kind})
     figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)
@@ -245,7 +270,9 @@ def main(argv=None):
              f"{len(runs)} runs, {preset['num_envs']} envs each, {iterations} PPO iterations ({env_steps / 1e6:.1f} M env steps per run; "
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
              f"device {jax.devices()[0].device_kind}; wall time {t_study / 60:.1f} min over {len(calls)} call(s) of this command "
-             f"(this call {t_total / 60:.1f} min, its training {t_train / 60:.1f} min; compile included).", "",
+             f"(this call {t_total / 60:.1f} min, its training {t_train / 60:.1f} min; compile included)."
+             + (f" Training env: --env {a.env}" if a.env else "")
+             + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from), "",
              "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "
              "hop period (ID) [s] | cycles with flight (ID) |",
              "|---|---|---|---|---|---|---|---|"]

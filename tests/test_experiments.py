@@ -71,3 +71,17 @@ def test_plot_training_reads_a_sweep(tmp_path):
     assert pt.run_labels(6, None)[1] is None
     out = pt.plot(runs, tmp_path / "c.png", 2, "t")
     assert out.stat().st_size > 10_000
+
+
+def test_env_from_stages_are_parsed_and_checked():
+    import pytest
+
+    from experiments.ablation import parse_env_from
+
+    got = parse_env_from(["27:rewards.weights.tracking_lin_vel=6.0", "5:rewards.tracking_sigma=0.2",
+                          "27:rewards.weights.alive=1.0"], num_chunks=40)
+    assert got == [(5, ["rewards.tracking_sigma=0.2"]), (27, ["rewards.weights.tracking_lin_vel=6.0", "rewards.weights.alive=1.0"])]
+    for bad in ("rewards.weights.alive=1.0", "x:rewards.weights.alive=1.0", "3:alive", "0:rewards.weights.alive=1.0",
+                "40:rewards.weights.alive=1.0"):
+        with pytest.raises(SystemExit, match="--env-from"):
+            parse_env_from([bad], num_chunks=40)

@@ -11,7 +11,7 @@ import json
 import math
 import os
 import time
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
@@ -218,4 +218,37 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
         if writer is not None:
             writer.close()
         manager.close()
+    return state, last
+
+
+def run_stages(stages: Sequence[Tuple[int, Callable[[Any], Tuple[Any, Dict[str, Any]]]]], init_state: Any,
+               num_chunks: int, out_dir: str, *, time_budget_s: Optional[float] = None,
+               print_fn: Callable[[str], None] = print, **kwargs) -> Tuple[Any, Dict]:
+    """:func:`run_training` in stages: ``stages`` is ``[(first_chunk, train_chunk_fn), ...]``
+    with first_chunk 0 for the first stage and increasing; stage i trains chunks
+    ``first_chunk_i .. first_chunk_{i+1} - 1`` with its own chunk function (e.g. another reward),
+    all into one ``out_dir`` (one checkpoint series, one metrics file). Resuming picks the stage
+    of the latest checkpoint. The time budget covers all stages; when it stops a stage early, the
+    later stages are not started. Other keyword arguments go to :func:`run_training`."""
+    starts = [s for s, _ in stages]
+    if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])):
+        raise ValueError(f"stage starts must begin at 0 and increase, got {starts}")
+    t0 = time.perf_counter()
+    state, last = init_state, {}
+    for i, (start, fn) in enumerate(stages):
+        end = min(starts[i + 1] if i + 1 < len(stages) else num_chunks, num_chunks)
+        if start >= end:
+            break
+        left = None if time_budget_s is None else time_budget_s - (time.perf_counter() - t0)
+        if i > 0 and left is not None and left <= 0:  # like run_training, a call trains at least one chunk
+            break
+        if len(stages) > 1:
+            print_fn(f"stage {i + 1}/{len(stages)}: chunks {start + 1}..{end}")
+        state, m = run_training(fn, state, end, out_dir, time_budget_s=left, print_fn=print_fn, **kwargs)
+        last = m or last
+        manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), writable=False)
+        done = manager.latest_step() or 0
+        manager.close()
+        if done < end:  # stopped by the budget inside this stage
+            break
     return state, last
