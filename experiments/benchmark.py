@@ -12,6 +12,7 @@ Timings here are measurements for the record, never test assertions.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import subprocess
@@ -251,7 +252,9 @@ def main(argv=None):
         seen = set()
         for spec in specs:  # one row per distinct rollout: a change of PPO alone leaves it as it is
             c = train_cfg(a.train_envs, a.train_iterations, spec)
-            what = (c.network, c.num_steps, c.normalize_observations, c.obs_clip, c.value_pass)
+            from omega.agents.config import EstimatorConfig, PPOConfig
+
+            what = dataclasses.replace(c, ppo=PPOConfig(), estimator=EstimatorConfig())  # what the rollout reads
             if what not in seen:
                 seen.add(what)
                 add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec)))

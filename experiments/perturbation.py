@@ -57,17 +57,20 @@ def period_means(t, x, period):
     return t[: m * n_per].reshape(m, n_per)[:, -1], x[: m * n_per].reshape(m, n_per).mean(1)
 
 
-def pre_push_bands(t, speed_err, sched_err, period, push_t):
-    """The bands of the module docstring: (speed band [m/s], schedule band [fraction of the
-    period]), mean + BAND_SIGMAS·std of the period means in the PRE_PUSH_WINDOW_S before the push
-    (+1e-3 so that a constant error is inside its own band); NaNs with fewer than 2 periods."""
-    tt, se = period_means(t, speed_err, period)
-    _, pe = period_means(t, sched_err, period)
+def _bands(tt, se, pe, push_t):
     pre = (tt <= push_t) & (tt > push_t - PRE_PUSH_WINDOW_S)
     if pre.sum() < 2:
         return float("nan"), float("nan")
     return (float(se[pre].mean() + BAND_SIGMAS * se[pre].std() + 1e-3),
             float(pe[pre].mean() + BAND_SIGMAS * pe[pre].std() + 1e-3))
+
+
+def pre_push_bands(t, speed_err, sched_err, period, push_t):
+    """The bands of the module docstring: (speed band [m/s], schedule band [fraction of the
+    period]), mean + BAND_SIGMAS·std of the period means in the PRE_PUSH_WINDOW_S before the push
+    (+1e-3 so that a constant error is inside its own band); NaNs with fewer than 2 periods."""
+    tt, se = period_means(t, speed_err, period)
+    return _bands(tt, se, period_means(t, sched_err, period)[1], push_t)
 
 
 def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: float | None = RECOVERY_HOLD_S):
@@ -77,11 +80,11 @@ def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: f
     trace, or only where less than ``hold_s`` of trace is left to tell (a 10 s trace with the push
     at 5.7 s can tell recoveries up to 2.3 s); a period in which the robot has fallen is never
     inside the band."""
-    band_s, band_p = pre_push_bands(t, speed_err, sched_err, period, push_t)
+    tt, se = period_means(t, speed_err, period)
+    pe = period_means(t, sched_err, period)[1]
+    band_s, band_p = _bands(tt, se, pe, push_t)
     if not np.isfinite(band_s):
         return float("nan")
-    tt, se = period_means(t, speed_err, period)
-    _, pe = period_means(t, sched_err, period)
     inside = (se <= band_s) & (pe <= band_p)
     if alive is not None:
         inside &= period_means(t, alive, period)[1] >= 1.0  # alive in every step of the period

@@ -40,6 +40,15 @@ def test_each_chunk_is_trained_by_its_stage(stages, tmp_path):
     assert counts[0] == 0 and counts[1] == 0  # stage 1: the clean env
     assert counts[2] > 0 and counts[3] > 0  # stage 2: the env that injects non-finite steps
     assert int(state.iteration) == 4 * CONFIG.iterations_per_chunk
+    # called again on the finished folder: nothing is trained, the trained state comes back
+    again, _ = run_stages(fns, init, 4, str(tmp_path), tensorboard=False, print_fn=lambda s: None)
+    assert nonfinite_by_chunk(tmp_path) == counts
+    assert int(again.iteration) == 4 * CONFIG.iterations_per_chunk
+    # extended by one chunk: stage 1 (finished) is skipped, stage 2 trains chunk 4
+    more, _ = run_stages(fns, init, 5, str(tmp_path), tensorboard=False, print_fn=lambda s: None)
+    counts = nonfinite_by_chunk(tmp_path)
+    assert sorted(counts) == [0, 1, 2, 3, 4] and counts[4] > 0
+    assert int(more.iteration) == 5 * CONFIG.iterations_per_chunk
 
 
 def test_budget_stops_the_stage_and_resume_continues_in_the_right_stage(stages, tmp_path):

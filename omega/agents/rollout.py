@@ -74,20 +74,19 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             nxt_state_n = normalize_leaf(obs_stats, "state", _sanitize(nxt_state), clip, norm_on)
             nxt_priv_n = normalize_leaf(obs_stats, "privileged_state", _sanitize(nxt_priv), clip,
                                         norm_on)
-            if per_step_values:
-                value = nets.critic.apply(params["critic"], n["privileged_state"])
-                next_value = nets.critic.apply(params["critic"], nxt_priv_n)
-            else:  # filled in after the loop (see value_pass)
-                value = next_value = jnp.zeros_like(reward)
-
-            tr = Transition(
+            # The Transition's fields; V(s_t), V(s_{t+1}) here or after the loop (value_pass).
+            tr = dict(
                 history=n["history"], state=n["state"], privileged_state=n["privileged_state"],
                 next_state=nxt_state_n, estimator_target=_sanitize(obs["estimator_target"]),
-                action=action, log_prob=logp, mean=mean, log_std=log_std, value=value,
-                next_value=next_value, reward=reward, done=done,
-                truncation=nxt.info["truncation"], valid=valid,
+                action=action, log_prob=logp, mean=mean, log_std=log_std,
+                reward=reward, done=done, truncation=nxt.info["truncation"], valid=valid,
                 raw_state=raw["state"], raw_privileged_state=raw["privileged_state"],
                 latent_mean=enc.latent_mean, velocity_estimate=enc.velocity)
+            if per_step_values:
+                tr.update(value=nets.critic.apply(params["critic"], n["privileged_state"]),
+                          next_value=nets.critic.apply(params["critic"], nxt_priv_n))
+            else:
+                tr.update(next_privileged_state=nxt_priv_n)
 
             ep_ret = tracker.ret + reward
             ep_len = tracker.length + 1
@@ -100,14 +99,14 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
                 stats["env/" + k] = _sanitize(v)
             tracker = EpisodeTracker(ret=ep_ret * (1.0 - done),
                                      length=(ep_len * (1.0 - done)).astype(jnp.int32))
-            return (nxt, tracker), (tr, stats, None if per_step_values else nxt_priv_n)
+            return (nxt, tracker), (tr, stats)
 
         keys = jax.random.split(key, config.num_steps)
-        (env_state, tracker), (transitions, stats, next_priv) = jax.lax.scan(
-            one_step, (env_state, tracker), keys)
+        (env_state, tracker), (fields, stats) = jax.lax.scan(one_step, (env_state, tracker), keys)
         if not per_step_values:  # one critic pass over all (T, N) rows of s_t and of s_{t+1}
-            both = nets.critic.apply(params["critic"], jnp.stack([transitions.privileged_state, next_priv]))
-            transitions = transitions.replace(value=both[0], next_value=both[1])
-        return env_state, tracker, transitions, stats
+            both = nets.critic.apply(params["critic"], jnp.stack([fields["privileged_state"],
+                                                                  fields.pop("next_privileged_state")]))
+            fields.update(value=both[0], next_value=both[1])
+        return env_state, tracker, Transition(**fields), stats
 
     return rollout

@@ -233,22 +233,29 @@ def run_stages(stages: Sequence[Tuple[int, Callable[[Any], Tuple[Any, Dict[str, 
     starts = [s for s, _ in stages]
     if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])):
         raise ValueError(f"stage starts must begin at 0 and increase, got {starts}")
+
+    def chunks_done() -> int:
+        manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), writable=False)
+        step = manager.latest_step() or 0
+        manager.close()
+        return step
+
+    bounds = [(s, min(starts[i + 1] if i + 1 < len(stages) else num_chunks, num_chunks), fn)
+              for i, (s, fn) in enumerate(stages)]
+    bounds = [b for b in bounds if b[0] < b[1]]  # stages that start before the run's end
     t0 = time.perf_counter()
-    state, last = init_state, {}
-    for i, (start, fn) in enumerate(stages):
-        end = min(starts[i + 1] if i + 1 < len(stages) else num_chunks, num_chunks)
-        if start >= end:
-            break
+    state, last, done = init_state, {}, chunks_done()
+    for i, (start, end, fn) in enumerate(bounds):
+        if done >= end and i + 1 < len(bounds):  # finished in an earlier call (the last one restores the state)
+            continue
         left = None if time_budget_s is None else time_budget_s - (time.perf_counter() - t0)
         if i > 0 and left is not None and left <= 0:  # like run_training, a call trains at least one chunk
             break
-        if len(stages) > 1:
-            print_fn(f"stage {i + 1}/{len(stages)}: chunks {start + 1}..{end}")
+        if len(bounds) > 1:
+            print_fn(f"stage {i + 1}/{len(bounds)}: chunks {start + 1}..{end}")
         state, m = run_training(fn, state, end, out_dir, time_budget_s=left, print_fn=print_fn, **kwargs)
         last = m or last
-        manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), writable=False)
-        done = manager.latest_step() or 0
-        manager.close()
+        done = chunks_done()
         if done < end:  # stopped by the budget inside this stage
             break
     return state, last
