@@ -34,7 +34,7 @@ from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from experiments.common import (  # noqa: E402
-    add_common_args, eval_env, init_sweep, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    add_common_args, eval_env, init_sweep, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, write_json,
 )
 
@@ -171,9 +171,14 @@ def main(argv=None):
                    help="from chunk CHUNK (0-based, > 0) on, train with this EnvConfig setting on top of --env (repeatable; "
                         "a stage per distinct CHUNK, each keeping the settings of the stages before it), e.g. "
                         "27:rewards.weights.tracking_lin_vel=6.0 (docs/results.md: raise the tracking weight once the hop is locked)")
+    p.add_argument("--single-stage", action="store_true",
+                   help="train with --env only, without the preset's later stages (the paper preset raises the "
+                        "tracking weight x3 for its last quarter; an explicit --env-from replaces those stages)")
     a = p.parse_args(argv)
     enable_compilation_cache()
     preset = resolve(a)
+    if not a.env_from and not a.single_stage:
+        a.env_from = preset_env_from(preset)
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:

@@ -21,8 +21,11 @@ from omega.physics.terrain import TerrainConfig
 PRESETS = {
     "cpu": dict(num_envs=64, num_steps=24, iterations_per_chunk=10, num_chunks=6, seeds=1,
                 eval_episodes=4, eval_seconds=6.0, terrain="flat"),
-    "paper": dict(num_envs=4096, num_steps=24, iterations_per_chunk=50, num_chunks=12, seeds=5,
-                  eval_episodes=32, eval_seconds=20.0, terrain="mixed"),
+    # 800 iterations (79 M env steps per run, about the 81 M of the best 2,048-env runs of
+    # docs/results.md), the last quarter with the tracking weight x3: the two-stage recipe of those runs.
+    "paper": dict(num_envs=4096, num_steps=24, iterations_per_chunk=50, num_chunks=16, seeds=5,
+                  eval_episodes=32, eval_seconds=20.0, terrain="mixed",
+                  stages=((0.75, ("rewards.weights.tracking_lin_vel=6.0",)),)),
 }
 ALL_TERRAINS = TerrainConfig(types=("flat", "slope", "rough_slope", "stairs"), proportions=(0.4, 0.2, 0.2, 0.2))
 
@@ -58,6 +61,19 @@ def resolve(args) -> dict:
         if getattr(args, a, None) is not None:
             cfg[k] = getattr(args, a)
     return cfg
+
+
+def preset_env_from(preset: dict) -> list:
+    """The preset's training stages as ``--env-from CHUNK:NAME=VALUE`` specs: each stage starts at
+    a fraction of the preset's chunks (rounded), so ``--chunks`` scales it; a stage that would
+    start at chunk 0 or after the last chunk is dropped."""
+    n = preset["num_chunks"]
+    specs = []
+    for frac, assignments in preset.get("stages", ()):
+        c = int(round(frac * n))
+        if 0 < c < n:
+            specs += [f"{c}:{x}" for x in assignments]
+    return specs
 
 
 def time_budget_s(args) -> float | None:

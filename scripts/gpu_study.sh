@@ -6,8 +6,9 @@
 # PHASE
 #   ablation  train the ablation sweep (resuming runs/ablation_paper if a warm machine still has
 #             it) until DEADLINE_S seconds after the start minus EVAL_RESERVE, then evaluate.
-#             Size: ABL_ARGS (default "--seeds 3 --envs 2048", the 2026-12-14 runs; the full
-#             preset is "" and needs ~15 min of training).
+#             Size: ABL_ARGS (default "--seeds 3 --envs 2048", the 2026-12-14 runs) and ABL_CHUNKS
+#             (default "--chunks 40"); the full preset is ABL_ARGS="" ABL_CHUNKS="" (~12 min of
+#             training: TRAIN_ONLY=1 in a first call, then the same phase again to finish and evaluate).
 #   jt        train the joint-target policy of experiments.transfer until the deadline.
 #   ps        train row 3's policy on the closed chain in MJX (experiments.transfer) until the deadline.
 #   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
@@ -41,11 +42,14 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import jax; print('jax', jax.__version__, jax.devices())"
 case "$PHASE" in
   ablation)
+    # TRAIN_ONLY=1: train until the deadline and stop (a later call on the warm machine resumes and
+    # evaluates); EVAL_RESERVE is then only the time kept for packing.
+    [ "${TRAIN_ONLY:-0}" = 1 ] && EVAL_ARG=--train-only || EVAL_ARG=
     MIN=$(python -c "print(max(1.0, ($(left) - ${EVAL_RESERVE:-150}) / 60))")
-    log "ablation (${ABL_ARGS---seeds 3 --envs 2048}) for $MIN min, then evaluation"
-    python -m experiments.ablation --preset paper ${ABL_ARGS---seeds 3 --envs 2048} --chunks 40 --out runs/ablation_paper \
-      --train-minutes "$MIN" 2>&1 | quiet | tee runs/ablation_paper.log
-    python -m experiments.plot_training runs/ablation_paper --seeds 3 2>&1 | quiet
+    log "ablation (${ABL_ARGS---seeds 3 --envs 2048}, ${ABL_CHUNKS---chunks 40}) for $MIN min${EVAL_ARG:+, train only}"
+    python -m experiments.ablation --preset paper ${ABL_ARGS---seeds 3 --envs 2048} ${ABL_CHUNKS---chunks 40} --out runs/ablation_paper \
+      --train-minutes "$MIN" $EVAL_ARG 2>&1 | quiet | tee -a runs/ablation_paper.log
+    [ -z "$EVAL_ARG" ] && python -m experiments.plot_training runs/ablation_paper --seeds ${PLOT_SEEDS:-3} 2>&1 | quiet
     pack results_ablation runs/ablation_paper runs/ablation_paper.log ;;
   jt)
     MIN=$(python -c "print(max(1.0, ($(left) - 40) / 60))")

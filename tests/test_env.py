@@ -164,6 +164,32 @@ def test_randomization_changes_between_episodes(env, fns):
     assert abs(float(after.obs["state"][3])) < 0.1  # the fresh episode is upright
 
 
+def test_sampled_friction_is_the_contact_friction():
+    """The contact's friction coefficient is the sampled one, also below the MJCF's 1.0: checked
+    with C MuJoCo's own contact (its rule for two geoms of equal priority is the larger of the
+    two coefficients, so a value set on the foot alone was raised to 1.0) and with MJX's."""
+    from mujoco import mjx
+
+    e = HopperEnv(EnvConfig(randomization=dataclasses.replace(RandomizationConfig.off(), friction=(0.3, 0.6))))
+    for seed in (0, 1):
+        s = e.reset(jax.random.PRNGKey(seed))
+        fr = float(s.params.friction_value)
+        assert 0.3 <= fr <= 0.6
+        m = e.mj_model.__copy__()
+        m.geom_friction[:] = np.asarray(s.params.geom_friction)
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(s.data.qpos)
+        d.qpos[e.index.base_qpos[2]] -= e.config.init_height_m + 0.002  # foot 2 mm into the floor
+        mujoco.mj_forward(m, d)
+        assert d.ncon >= 1
+        np.testing.assert_allclose(d.contact.friction[:d.ncon, 0], fr, rtol=1e-6)
+        dx = mjx.forward(e.episode_model(s.params), mjx.put_data(m, d))
+        active = np.asarray(dx._impl.contact.dist if hasattr(dx, "_impl") else dx.contact.dist) < 0
+        mu = np.asarray(dx._impl.contact.friction if hasattr(dx, "_impl") else dx.contact.friction)[:, 0]
+        assert active.any()
+        np.testing.assert_allclose(mu[active], fr, rtol=1e-6)
+
+
 def test_push_changes_base_velocity(env, fns):
     reset, step_nr, _ = fns
     s = lifted(env, reset(jax.random.PRNGKey(5)))

@@ -85,3 +85,19 @@ def test_env_from_stages_are_parsed_and_checked():
                 "40:rewards.weights.alive=1.0"):
         with pytest.raises(SystemExit, match="--env-from"):
             parse_env_from([bad], num_chunks=40)
+
+
+def test_preset_stages_scale_with_the_chunk_count():
+    """The paper preset's second stage starts at 3/4 of its chunks, whatever --chunks says; a stage
+    that cannot start inside the run is dropped; the CPU preset has one stage."""
+    from experiments.ablation import parse_env_from
+    from experiments.common import PRESETS, preset_env_from
+
+    paper = PRESETS["paper"]
+    assert paper["num_chunks"] * paper["iterations_per_chunk"] == 800
+    assert preset_env_from(paper) == ["12:rewards.weights.tracking_lin_vel=6.0"]
+    assert preset_env_from({**paper, "num_chunks": 40}) == ["30:rewards.weights.tracking_lin_vel=6.0"]
+    assert preset_env_from({**paper, "num_chunks": 1}) == []
+    assert preset_env_from(PRESETS["cpu"]) == []
+    # the specs are what --env-from accepts
+    assert parse_env_from(preset_env_from({**paper, "num_chunks": 4}), 4) == [(3, ["rewards.weights.tracking_lin_vel=6.0"])]

@@ -209,7 +209,11 @@ class HopperEnv:
         mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], rz.link_mass_scale, (len(self._link_bodies),)))
         ipos = m.body_ipos.at[base].add(_uniform(ks[2], rz.com_offset_m, (3,)))
         fr = _uniform(ks[3], rz.friction)
-        friction = m.geom_friction.at[self.index.foot_geom, 0].set(fr)
+        # MuJoCo (and MJX) use the larger of the two geoms' coefficients for a contact of equal
+        # priority, so the sampled value goes on the foot and on the floor alike: set on the foot
+        # alone, any value below the floor's 1.0 was silently raised to 1.0.
+        contact_geoms = jnp.array([self.index.foot_geom, self.index.floor_geom])
+        friction = m.geom_friction.at[contact_geoms, 0].set(fr)
         leg_scale = _uniform(ks[4], rz.leg_length_scale, (2,))
         leg = ParallelLeg(r=DEFAULT_LEG.r, D=DEFAULT_LEG.D * leg_scale[0], d=DEFAULT_LEG.d * leg_scale[1],
                           q_min=DEFAULT_LEG.q_min, q_max=DEFAULT_LEG.q_max)
