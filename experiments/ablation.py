@@ -220,7 +220,8 @@ def main(argv=None):
     _append_timing(out, {"train_seconds": t_train, "eval": not a.train_only, "device": jax.devices()[0].device_kind,
                          "iterations_after": int(np.max(np.asarray(state.iteration)))})
     if a.train_only:
-        print(f"[ablation] --train-only: stopping after {t_train:.0f} s; checkpoints in {out / 'train'}")
+        save_policies(out / POLICIES_FILE, state)  # small (no env state): usable before the evaluation
+        print(f"[ablation] --train-only: stopping after {t_train:.0f} s; checkpoints in {out / 'train'}, policies in {out / POLICIES_FILE}")
         return
     iterations = int(np.max(np.asarray(state.iteration)))
     env_steps = iterations * tcfg.num_envs * tcfg.num_steps
