@@ -101,3 +101,32 @@ def test_preset_stages_scale_with_the_chunk_count():
     assert preset_env_from(PRESETS["cpu"]) == []
     # the specs are what --env-from accepts
     assert parse_env_from(preset_env_from({**paper, "num_chunks": 4}), 4) == [(3, ["rewards.weights.tracking_lin_vel=6.0"])]
+
+
+def test_dr_sensitivity_items_and_offsets():
+    """Each single-item config differs from the nominal one in exactly that field, set to the
+    training range; the offsets are the alive-step means after the settling steps (by hand)."""
+    import dataclasses
+
+    import numpy as np
+
+    from experiments.dr_sensitivity import item_configs, offsets
+    from omega.physics.config import RandomizationConfig
+
+    full, nominal = RandomizationConfig(), RandomizationConfig.off()
+    got = item_configs(full, nominal)
+    assert got["none"] == nominal and got["all"] == full
+    fields = [f.name for f in dataclasses.fields(RandomizationConfig)]
+    assert set(got) - {"none", "all"} == {f for f in fields if getattr(full, f) != getattr(nominal, f)}
+    for name, cfg in got.items():
+        if name in ("none", "all"):
+            continue
+        differ = [f for f in fields if getattr(cfg, f) != getattr(nominal, f)]
+        assert differ == [name] and getattr(cfg, name) == getattr(full, name)
+    v = np.zeros((2, 5, 3))
+    v[0, :, 0] = [9.0, 9.0, 0.4, 0.5, 0.6]  # episode 0: v_x after 2 settling steps 0.4, 0.5, 0.6
+    v[1, :, 1] = [9.0, 9.0, 0.1, 0.3, 7.0]  # episode 1: v_y 0.1, 0.3, then dead (7.0 left out)
+    alive = np.array([[1, 1, 1, 1, 1], [1, 1, 1, 1, 0]])
+    off = offsets(v, alive, np.array([0.3, 0.0]), settle_steps=2)
+    np.testing.assert_allclose(off["vx_offset"], [0.5 - 0.3, 0.0 - 0.3])
+    np.testing.assert_allclose(off["vy_offset"], [0.0, 0.2])

@@ -140,7 +140,8 @@ class TrainConfig:
       value_pass: where the rollout evaluates the critic (V(s_t) and V(s_{t+1})):
         "after_rollout" (chosen) once over all (num_steps, num_envs) observations after the
         env loop, "per_step" inside the loop at every step (the first form). Same numbers to
-        float rounding; the first takes two MLP passes off the sequential loop.
+        float rounding; the first takes two MLP passes off the sequential loop, which on the
+        GPU did not make the rollout faster (H200: 706 k vs 729 k steps/s, docs/benchmarks.md).
       network, ppo, estimator: sub-configs.
     """
 

@@ -1,0 +1,144 @@
+"""Which domain-randomization item drives a policy's speed error? One item on at a time.
+
+    python -m experiments.dr_sensitivity --policy docs/policies/ablation_gpu_osc_ft_proposed_seed0.npz --preset paper
+
+Evaluates one policy (flat ground, no pushes, 3D unless ``--planar``) with the randomization
+off (``RandomizationConfig.off()``: nominal masses, gains, no latency, no sensor noise, friction
+0.8), with all of it on (the training ranges of ``RandomizationConfig()``), and with each item of
+``RandomizationConfig`` on alone at its training range. Per item and command: the mean speed error
+|v_xy − v_cmd| per step (omega.evaluation), and the steady offsets of v_x − v_cmd and v_y (mean
+over the episode after the first ``--settle`` seconds, in the yaw frame; mean ± std across
+episodes, i.e. across the random draws of that item). Writes ``dr_sensitivity.json``, ``.csv`` and
+a bar chart ``dr_sensitivity.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
+
+cpu_safe_xla_flags()
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import dataclasses  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Dict  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from omega.evaluation import make_evaluator  # noqa: E402
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
+from omega.physics.env import HopperEnv  # noqa: E402
+from experiments.common import PRESETS, write_json  # noqa: E402
+
+DEFAULT_COMMANDS = (-0.3, 0.0, 0.3)  # [m/s] forward commands, chosen: both ends and the middle of the training range
+DEFAULT_PERIOD_S = 0.4  # the paper's push-recovery period
+DEFAULT_EPISODES = 8  # chosen: random draws per item and command
+DEFAULT_SECONDS = 12.0  # chosen
+DEFAULT_SETTLE_S = 2.0  # chosen: the start from standing is left out of the offsets
+
+
+def item_configs(full: RandomizationConfig, nominal: RandomizationConfig) -> Dict[str, RandomizationConfig]:
+    """``{"none": nominal, "all": full, <field>: nominal with that field at full's range, ...}``;
+    a field whose range is the same in both is left out (turning it on would change nothing)."""
+    out = {"none": nominal, "all": full}
+    for f in dataclasses.fields(RandomizationConfig):
+        if getattr(full, f.name) != getattr(nominal, f.name):
+            out[f.name] = dataclasses.replace(nominal, **{f.name: getattr(full, f.name)})
+    return out
+
+
+def offsets(base_lin_vel: np.ndarray, alive: np.ndarray, command: np.ndarray, settle_steps: int) -> Dict[str, np.ndarray]:
+    """Per-episode steady offsets from a recorded trace: ``base_lin_vel`` (episodes, steps, 3) [m/s]
+    yaw frame, ``alive`` (episodes, steps); the mean over the alive steps after ``settle_steps`` of
+    v_x − command_x and of v_y − command_y."""
+    v = base_lin_vel[:, settle_steps:, :2]
+    w = alive[:, settle_steps:].astype(np.float64)
+    n = np.maximum(w.sum(1), 1.0)
+    mean = (v * w[..., None]).sum(1) / n[:, None]
+    return {"vx_offset": mean[:, 0] - command[0], "vy_offset": mean[:, 1] - command[1]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, help="a policies file or an ablation folder")
+    p.add_argument("--variant", default="proposed")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="preset the policy was trained with")
+    p.add_argument("--commands", default=",".join(f"{c:g}" for c in DEFAULT_COMMANDS), help="forward commands [m/s], comma list")
+    p.add_argument("--period", type=float, default=DEFAULT_PERIOD_S, help="gait period T [s]")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES)
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS)
+    p.add_argument("--settle", type=float, default=DEFAULT_SETTLE_S, help="seconds left out of the offsets")
+    p.add_argument("--planar", action="store_true", help="the 2D mode (x–z plane)")
+    p.add_argument("--out", default="runs/dr_sensitivity")
+    a = p.parse_args(argv)
+    if a.episodes < 1 or a.seconds <= a.settle:
+        raise SystemExit("[dr_sensitivity] needs --episodes >= 1 and --seconds > --settle")
+    enable_compilation_cache()
+    from omega.api import load_policy
+
+    try:
+        _, info = load_policy(a.policy, run=(a.variant, a.seed), preset=a.preset)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"[dr_sensitivity] {e}")
+    commands = [float(c) for c in a.commands.split(",")]
+    configs = item_configs(RandomizationConfig(), RandomizationConfig.off())
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.episodes)])
+    rows = []
+    for item, rz in configs.items():
+        t0 = time.perf_counter()
+        env = HopperEnv(EnvConfig(randomization=rz, planar=a.planar, push=PushConfig(random_interval_s=0.0),
+                                  episode_length_s=a.seconds + 1.0))
+        dt = env.config.control_dt
+        steps = int(round(a.seconds / dt))
+        ev = jax.jit(jax.vmap(make_evaluator(env, info["policy"], steps, record=True), in_axes=(None,) * 5 + (0,)))
+        for c in commands:
+            cmd = np.array([c, 0.0], np.float32)
+            r = ev(info["params"], info["obs_stats"], info["variant"], jnp.asarray(cmd), jnp.float32(a.period), keys)
+            tr = r["trace"]
+            off = offsets(np.asarray(tr["base_lin_vel"]), np.asarray(tr["alive"]), cmd, int(round(a.settle / dt)))
+            rows.append({"item": item, "command": c, "speed_error": float(np.mean(r["speed_error"])),
+                         "survived": float(np.mean(r["survived"])),
+                         "vx_offset_mean": float(np.mean(off["vx_offset"])), "vx_offset_std": float(np.std(off["vx_offset"])),
+                         "vy_offset_mean": float(np.mean(off["vy_offset"])), "vy_offset_std": float(np.std(off["vy_offset"]))})
+        mine = [x for x in rows if x["item"] == item]
+        print(f"[dr_sensitivity] {item:18s} speed error " + " ".join(f"{x['command']:+.2f}:{x['speed_error']:.3f}" for x in mine)
+              + " | v_x offset " + " ".join(f"{x['vx_offset_mean']:+.3f}±{x['vx_offset_std']:.3f}" for x in mine)
+              + " | v_y " + " ".join(f"{x['vy_offset_mean']:+.3f}±{x['vy_offset_std']:.3f}" for x in mine)
+              + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "dr_sensitivity.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    write_json(out / "dr_sensitivity.json", {"policy": str(info["path"]), "variant": a.variant, "seed": a.seed,
+                                             "iteration": info["iteration"], "period": a.period, "episodes": a.episodes,
+                                             "seconds": a.seconds, "settle": a.settle, "planar": a.planar,
+                                             "ranges": {k: dataclasses.asdict(v) for k, v in configs.items()}, "rows": rows})
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    items = list(configs)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.9 * len(items), 3.6))
+    width = 0.8 / len(commands)
+    for k, c in enumerate(commands):
+        vals = [next(x["speed_error"] for x in rows if x["item"] == it and x["command"] == c) for it in items]
+        ax.bar(np.arange(len(items)) + (k - (len(commands) - 1) / 2) * width, vals, width, label=f"v_cmd = {c:+.2f} m/s")
+    ax.set_xticks(range(len(items)), items, rotation=35, ha="right")
+    ax.set_ylabel("mean speed error [m/s]")
+    ax.set_title(f"speed error with one randomization item on ({a.variant}, it. {info['iteration']}, T = {a.period} s)")
+    ax.legend(fontsize=8)
+    fig.savefig(out / "dr_sensitivity.png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    print(f"[dr_sensitivity] wrote {out}/dr_sensitivity.json, .csv, .png")
+
+
+if __name__ == "__main__":
+    main()
