@@ -7,8 +7,9 @@
 #   ablation  train the ablation sweep (resuming runs/ablation_paper if a warm machine still has
 #             it) until DEADLINE_S seconds after the start minus EVAL_RESERVE, then evaluate.
 #             Size: ABL_ARGS (default "--seeds 3 --envs 2048", the 2026-12-14 runs) and ABL_CHUNKS
-#             (default "--chunks 40"); the full preset is ABL_ARGS="" ABL_CHUNKS="" (~12 min of
-#             training: TRAIN_ONLY=1 in a first call, then the same phase again to finish and evaluate).
+#             (default "--chunks 40"); the full preset is ABL_ARGS="" ABL_CHUNKS="" (~17 min of
+#             training on an H100: TRAIN_ONLY=1 in a first call, then the same phase again to finish
+#             and evaluate).
 #   jt        train the joint-target policy of experiments.transfer until the deadline.
 #   ps        train row 3's policy on the closed chain in MJX (experiments.transfer) until the deadline.
 #   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
