@@ -78,19 +78,28 @@ METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "fli
 def state_from_policies(state, file: Path, runs, preset_name: str):
     """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
-    --eval-only where the checkpoints did not travel (a GPU run brought back without them)."""
+    --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
+    for --init-from (also the adapted learning rate where the file holds it; the optimiser and env
+    states stay those of ``state``)."""
     from omega.api import load_policy
 
     got = []
     for v, seed in runs:
         try:
             _, info = load_policy(str(file), run=(v, seed), preset=preset_name)
+        except FileNotFoundError as e:
+            raise SystemExit(f"{file}: {e}")
         except (KeyError, ValueError, IndexError) as e:
-            raise SystemExit(f"--eval-only: {file} does not hold run ({v}, seed {seed}): {e}")
+            raise SystemExit(f"{file} does not hold run ({v}, seed {seed}): {e}")
         got.append(info)
+    lr = np.asarray(state.learning_rate).copy()
+    for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
+        if g.get("learning_rate") is not None:
+            lr[i] = g["learning_rate"]
     return state.replace(params=stack_trees([g["params"] for g in got]), obs_stats=stack_trees([g["obs_stats"] for g in got]),
                          variant=stack_trees([g["variant"] for g in got]),
-                         iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype))
+                         iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype),
+                         learning_rate=jnp.asarray(lr, state.learning_rate.dtype))
 
 
 def in_distribution(speed, period, env_cfg):
@@ -171,12 +180,19 @@ def main(argv=None):
                    help="from chunk CHUNK (0-based, > 0) on, train with this EnvConfig setting on top of --env (repeatable; "
                         "a stage per distinct CHUNK, each keeping the settings of the stages before it), e.g. "
                         "27:rewards.weights.tracking_lin_vel=6.0 (docs/results.md: raise the tracking weight once the hop is locked)")
+    p.add_argument("--init-from", default=None, metavar="POLICIES_NPZ",
+                   help="start each run from the params and observation statistics of the same (variant, seed) in this "
+                        "policies file (e.g. the policies.npz of a --train-only call whose checkpoints are gone) and its "
+                        "adapted learning rate where saved; the optimisers and environments start fresh, the iteration "
+                        "count goes on from the file's; a checkpoint in --out wins (resume)")
     p.add_argument("--single-stage", action="store_true",
                    help="train with --env only, without the preset's later stages (the paper preset raises the "
                         "tracking weight x3 for its last quarter; an explicit --env-from replaces those stages)")
     a = p.parse_args(argv)
     enable_compilation_cache()
     preset = resolve(a)
+    if a.init_from and not Path(a.init_from).is_file():
+        raise SystemExit(f"--init-from: no policies file {a.init_from!r}")
     if not a.env_from and not a.single_stage:
         a.env_from = preset_env_from(preset)
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
@@ -201,6 +217,10 @@ def main(argv=None):
         final_env += assignments
         stages.append((start, make_sweep_chunk(make_trainer(tcfg, training_env(preset, overrides=final_env)), a.sweep)[0]))
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
+    if a.init_from and not a.eval_only:
+        state = state_from_policies(state, Path(a.init_from), runs, a.preset)
+        print(f"[ablation] runs start from {a.init_from} (iteration {int(np.max(np.asarray(state.iteration)))}; "
+              "fresh optimisers and environments) unless --out holds a checkpoint", flush=True)
     if not a.eval_only:
         state, _ = run_stages(stages, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
                               time_budget_s=time_budget_s(a))

@@ -31,7 +31,7 @@ Run = Union[Tuple[str, int], int]
 # statistics, variant and iteration of every run, keyed by pytree path. A few MB, where a training
 # checkpoint also holds every environment's state (hundreds of MB for a GPU sweep).
 POLICIES_FILE = "policies.npz"
-_POLICY_FIELDS = ("params", "obs_stats", "variant", "iteration")
+_POLICY_FIELDS = ("params", "obs_stats", "variant", "iteration", "learning_rate")  # (files before 2026-12-16 lack the last)
 _KEY = re.compile(r"\.(\w+)|\['([^']*)'\]|\[(\d+)\]")
 
 
@@ -43,6 +43,8 @@ def save_policies(path: Union[str, os.PathLike], state: Any) -> None:
     """Write the policies of a TrainState (batched or not) to ``path`` (``.npz``)."""
     flat = {}
     for name in _POLICY_FIELDS:
+        if getattr(state, name, None) is None:  # (a state-like object without the learning rate)
+            continue
         for kp, x in jax.tree_util.tree_flatten_with_path(getattr(state, name))[0]:
             flat[name + jax.tree_util.keystr(kp)] = np.asarray(x)
     np.savez_compressed(path, **flat)
@@ -131,7 +133,8 @@ def load_policy(path: str, run: Run = ("proposed", 0), preset: str = "cpu", envs
       ``(policy_fn, info)``: ``policy_fn(obs_dict) -> raw action`` (jitted; any leading batch axes);
       ``info`` has 'params', 'obs_stats', 'variant', 'networks', 'config' (TrainConfig), 'policy' (the
       ``make_policy`` function: (params, obs_stats, variant, obs) -> (action, velocity, contact)),
-      'run_index', 'step', 'meta', 'path', 'iteration'.
+      'run_index', 'step', 'meta', 'path', 'iteration', 'learning_rate' (the actor/critic's adapted
+      learning rate when saved, else None).
 
     Raises:
       FileNotFoundError: no complete checkpoint under ``path``.
@@ -189,6 +192,8 @@ def load_policy(path: str, run: Run = ("proposed", 0), preset: str = "cpu", envs
         return policy(params, obs_stats, variant, obs)[0]
 
     iteration = int(np.max(pick(raw["iteration"]))) if "iteration" in raw else None
+    learning_rate = float(pick(raw["learning_rate"])) if "learning_rate" in raw else None
     info = dict(params=params, obs_stats=obs_stats, variant=variant, networks=nets, config=config, policy=policy,
-                run_index=idx, step=meta.get("chunk"), meta=meta, path=root, iteration=iteration)
+                run_index=idx, step=meta.get("chunk"), meta=meta, path=root, iteration=iteration,
+                learning_rate=learning_rate)
     return jax.jit(policy_fn), info

@@ -328,7 +328,8 @@ def test_eval_only_state_from_a_policies_file(tmp_path):
     trainer = make_trainer(TrainConfig(num_envs=2, num_steps=4), HopperEnv(EnvConfig()))
     runs = [("proposed", 0), ("latent_only", 0)]
     saved = init_sweep(trainer, runs, base_seed=7)
-    saved = saved.replace(iteration=saved.iteration + np.array([3, 5], np.int32))
+    saved = saved.replace(iteration=saved.iteration + np.array([3, 5], np.int32),
+                          learning_rate=np.array([4e-4, 7e-5], np.float32))
     save_policies(tmp_path / "policies.npz", saved)
     fresh = init_sweep(trainer, runs, base_seed=0)
     got = state_from_policies(fresh, tmp_path / "policies.npz", runs, "cpu")
@@ -339,5 +340,12 @@ def test_eval_only_state_from_a_policies_file(tmp_path):
     np.testing.assert_array_equal(np.asarray(got.iteration), [3, 5])
     assert any(not np.array_equal(np.asarray(a), np.asarray(b))  # (the fresh state really was different)
                for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(saved.params)))
+    np.testing.assert_allclose(np.asarray(got.learning_rate), [4e-4, 7e-5])  # the adapted rate travels too
+    # --init-from: the optimiser and env states stay the fresh state's
+    for a, b in zip(jax.tree.leaves((got.policy_opt_state, got.estimator_opt_state, got.env_state.data.qpos)),
+                    jax.tree.leaves((fresh.policy_opt_state, fresh.estimator_opt_state, fresh.env_state.data.qpos))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(SystemExit, match="does not hold run"):
         state_from_policies(fresh, tmp_path / "policies.npz", [("proposed", 0), ("proposed", 1)], "cpu")
+    with pytest.raises(SystemExit, match="no policies file"):
+        state_from_policies(fresh, tmp_path / "missing.npz", runs, "cpu")
