@@ -5,7 +5,8 @@
 Evaluates one policy (flat ground, no pushes, 3D unless ``--planar``) with the randomization
 off (``RandomizationConfig.off()``: nominal masses, gains, no latency, no sensor noise, friction
 0.8), with all of it on (the training ranges of ``RandomizationConfig()``), and with each item of
-``RandomizationConfig`` on alone at its training range. Per item and command: the mean speed error
+``RandomizationConfig`` on alone at its training range (``--leave-one-out``: also each item
+off alone, the rest on). Per item and command: the mean speed error
 |v_xy − v_cmd| per step (omega.evaluation), and the steady offsets of v_x − v_cmd and v_y (mean
 over the episode after the first ``--settle`` seconds, in the yaw frame; mean ± std across
 episodes, i.e. across the random draws of that item). Writes ``dr_sensitivity.json``, ``.csv`` and
@@ -41,13 +42,18 @@ DEFAULT_SECONDS = 12.0  # chosen
 DEFAULT_SETTLE_S = 2.0  # chosen: the start from standing is left out of the offsets
 
 
-def item_configs(full: RandomizationConfig, nominal: RandomizationConfig) -> Dict[str, RandomizationConfig]:
+def item_configs(full: RandomizationConfig, nominal: RandomizationConfig,
+                 leave_one_out: bool = False) -> Dict[str, RandomizationConfig]:
     """``{"none": nominal, "all": full, <field>: nominal with that field at full's range, ...}``;
-    a field whose range is the same in both is left out (turning it on would change nothing)."""
+    a field whose range is the same in both is left out (turning it on would change nothing).
+    With ``leave_one_out`` also ``"all but <field>"``: full with that field at nominal."""
     out = {"none": nominal, "all": full}
-    for f in dataclasses.fields(RandomizationConfig):
-        if getattr(full, f.name) != getattr(nominal, f.name):
-            out[f.name] = dataclasses.replace(nominal, **{f.name: getattr(full, f.name)})
+    names = [f.name for f in dataclasses.fields(RandomizationConfig) if getattr(full, f.name) != getattr(nominal, f.name)]
+    for name in names:
+        out[name] = dataclasses.replace(nominal, **{name: getattr(full, name)})
+    if leave_one_out:
+        for name in names:
+            out[f"all but {name}"] = dataclasses.replace(full, **{name: getattr(nominal, name)})
     return out
 
 
@@ -74,6 +80,7 @@ def main(argv=None):
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS)
     p.add_argument("--settle", type=float, default=DEFAULT_SETTLE_S, help="seconds left out of the offsets")
     p.add_argument("--planar", action="store_true", help="the 2D mode (x–z plane)")
+    p.add_argument("--leave-one-out", action="store_true", help="also every item off alone, the rest on ('all but ITEM')")
     p.add_argument("--out", default="runs/dr_sensitivity")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.seconds <= a.settle:
@@ -86,7 +93,7 @@ def main(argv=None):
     except (FileNotFoundError, KeyError, ValueError) as e:
         raise SystemExit(f"[dr_sensitivity] {e}")
     commands = [float(c) for c in a.commands.split(",")]
-    configs = item_configs(RandomizationConfig(), RandomizationConfig.off())
+    configs = item_configs(RandomizationConfig(), RandomizationConfig.off(), a.leave_one_out)
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.episodes)])
     rows = []
     for item, rz in configs.items():
@@ -106,7 +113,7 @@ def main(argv=None):
                          "vx_offset_mean": float(np.mean(off["vx_offset"])), "vx_offset_std": float(np.std(off["vx_offset"])),
                          "vy_offset_mean": float(np.mean(off["vy_offset"])), "vy_offset_std": float(np.std(off["vy_offset"]))})
         mine = [x for x in rows if x["item"] == item]
-        print(f"[dr_sensitivity] {item:18s} speed error " + " ".join(f"{x['command']:+.2f}:{x['speed_error']:.3f}" for x in mine)
+        print(f"[dr_sensitivity] {item:26s} speed error " + " ".join(f"{x['command']:+.2f}:{x['speed_error']:.3f}" for x in mine)
               + " | v_x offset " + " ".join(f"{x['vx_offset_mean']:+.3f}±{x['vx_offset_std']:.3f}" for x in mine)
               + " | v_y " + " ".join(f"{x['vy_offset_mean']:+.3f}±{x['vy_offset_std']:.3f}" for x in mine)
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)

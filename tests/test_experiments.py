@@ -123,6 +123,11 @@ def test_dr_sensitivity_items_and_offsets():
             continue
         differ = [f for f in fields if getattr(cfg, f) != getattr(nominal, f)]
         assert differ == [name] and getattr(cfg, name) == getattr(full, name)
+    loo = item_configs(full, nominal, leave_one_out=True)
+    for name in set(got) - {"none", "all"}:
+        differ = [f for f in fields if getattr(loo[f"all but {name}"], f) != getattr(full, f)]
+        assert differ == [name] and getattr(loo[f"all but {name}"], name) == getattr(nominal, name)
+    assert len(loo) == 2 * len(got) - 2
     v = np.zeros((2, 5, 3))
     v[0, :, 0] = [9.0, 9.0, 0.4, 0.5, 0.6]  # episode 0: v_x after 2 settling steps 0.4, 0.5, 0.6
     v[1, :, 1] = [9.0, 9.0, 0.1, 0.3, 7.0]  # episode 1: v_y 0.1, 0.3, then dead (7.0 left out)
