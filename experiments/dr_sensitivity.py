@@ -68,6 +68,30 @@ def offsets(base_lin_vel: np.ndarray, alive: np.ndarray, command: np.ndarray, se
     return {"vx_offset": mean[:, 0] - command[0], "vy_offset": mean[:, 1] - command[1]}
 
 
+def plot(rows, path: Path, title: str) -> Path:
+    """Bar chart of ``rows`` (the JSON's): speed error per item (x, in row order), one bar per command."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    items = list(dict.fromkeys(x["item"] for x in rows))
+    commands = list(dict.fromkeys(x["command"] for x in rows))
+    err = {(x["item"], x["command"]): x["speed_error"] for x in rows}
+    fig, ax = plt.subplots(figsize=(1.0 + 0.9 * len(items), 3.6))
+    width = 0.8 / len(commands)
+    for k, c in enumerate(commands):
+        ax.bar(np.arange(len(items)) + (k - (len(commands) - 1) / 2) * width, [err[(it, c)] for it in items], width,
+               label=f"v_cmd = {c:+.2f} m/s")
+    ax.set_xticks(range(len(items)), items, rotation=35, ha="right")
+    ax.set_ylabel("mean speed error [m/s]")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, help="a policies file or an ablation folder")
@@ -127,23 +151,7 @@ def main(argv=None):
                                              "iteration": info["iteration"], "period": a.period, "episodes": a.episodes,
                                              "seconds": a.seconds, "settle": a.settle, "planar": a.planar,
                                              "ranges": {k: dataclasses.asdict(v) for k, v in configs.items()}, "rows": rows})
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    items = list(configs)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.9 * len(items), 3.6))
-    width = 0.8 / len(commands)
-    for k, c in enumerate(commands):
-        vals = [next(x["speed_error"] for x in rows if x["item"] == it and x["command"] == c) for it in items]
-        ax.bar(np.arange(len(items)) + (k - (len(commands) - 1) / 2) * width, vals, width, label=f"v_cmd = {c:+.2f} m/s")
-    ax.set_xticks(range(len(items)), items, rotation=35, ha="right")
-    ax.set_ylabel("mean speed error [m/s]")
-    ax.set_title(f"speed error with one randomization item on ({a.variant}, it. {info['iteration']}, T = {a.period} s)")
-    ax.legend(fontsize=8)
-    fig.savefig(out / "dr_sensitivity.png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    plot(rows, out / "dr_sensitivity.png", f"speed error per randomization setting ({a.variant}, it. {info['iteration']}, T = {a.period} s)")
     print(f"[dr_sensitivity] wrote {out}/dr_sensitivity.json, .csv, .png")
 
 
