@@ -76,6 +76,17 @@ def preset_env_from(preset: dict) -> list:
     return specs
 
 
+def load_policy_or_exit(path: str, run, preset: str, tag: str) -> dict:
+    """``omega.api.load_policy(path, run, preset)``'s info dict; a missing file or run is a
+    one-line SystemExit prefixed with ``[tag]`` (the experiments' --policy boundary)."""
+    from omega.api import load_policy
+
+    try:
+        return load_policy(path, run=run, preset=preset)[1]
+    except (FileNotFoundError, KeyError, ValueError, IndexError) as e:
+        raise SystemExit(f"[{tag}] --policy {path}: {e}")
+
+
 def time_budget_s(args) -> float | None:
     """--train-minutes in seconds (None: no budget)."""
     m = getattr(args, "train_minutes", None)

@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from omega.evaluation import make_evaluator  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, write_json  # noqa: E402
+from experiments.common import PRESETS, load_policy_or_exit, write_json  # noqa: E402
 
 DEFAULT_COMMANDS = (-0.3, 0.0, 0.3)  # [m/s] forward commands, chosen: both ends and the middle of the training range
 DEFAULT_PERIOD_S = 0.4  # the paper's push-recovery period
@@ -110,12 +110,7 @@ def main(argv=None):
     if a.episodes < 1 or a.seconds <= a.settle:
         raise SystemExit("[dr_sensitivity] needs --episodes >= 1 and --seconds > --settle")
     enable_compilation_cache()
-    from omega.api import load_policy
-
-    try:
-        _, info = load_policy(a.policy, run=(a.variant, a.seed), preset=a.preset)
-    except (FileNotFoundError, KeyError, ValueError) as e:
-        raise SystemExit(f"[dr_sensitivity] {e}")
+    info = load_policy_or_exit(a.policy, (a.variant, a.seed), a.preset, "dr_sensitivity")
     commands = [float(c) for c in a.commands.split(",")]
     configs = item_configs(RandomizationConfig(), RandomizationConfig.off(), a.leave_one_out)
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.episodes)])

@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from omega.evaluation import make_evaluator  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, write_json  # noqa: E402
+from experiments.common import PRESETS, load_policy_or_exit, write_json  # noqa: E402
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
 PAPER_COMMAND_M_S = (0.2, 0.0)
@@ -137,12 +137,7 @@ def main(argv=None):
     if a.trials < 1:
         raise SystemExit("[perturbation] --trials must be >= 1")
     enable_compilation_cache()
-    from omega.api import load_policy
-
-    try:
-        _, info = load_policy(a.policy, run=("proposed", a.seed), preset=a.preset)
-    except (FileNotFoundError, KeyError, ValueError) as e:
-        raise SystemExit(f"[perturbation] {e}")
+    info = load_policy_or_exit(a.policy, ("proposed", a.seed), a.preset, "perturbation")
     meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"]}
     env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))

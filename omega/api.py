@@ -43,8 +43,6 @@ def save_policies(path: Union[str, os.PathLike], state: Any) -> None:
     """Write the policies of a TrainState (batched or not) to ``path`` (``.npz``)."""
     flat = {}
     for name in _POLICY_FIELDS:
-        if getattr(state, name, None) is None:  # (a state-like object without the learning rate)
-            continue
         for kp, x in jax.tree_util.tree_flatten_with_path(getattr(state, name))[0]:
             flat[name + jax.tree_util.keystr(kp)] = np.asarray(x)
     np.savez_compressed(path, **flat)

@@ -158,13 +158,11 @@ def test_load_policy_restores_the_requested_run(tmp_path):
 
     # the policies-only file (what experiments.ablation writes after its evaluation) gives the
     # same policies as the checkpoint, in a folder of its own and as a file path
-    from types import SimpleNamespace
-
     from omega.api import POLICIES_FILE, save_policies
 
     only = tmp_path / "only"
     only.mkdir()
-    save_policies(only / POLICIES_FILE, SimpleNamespace(**{k: getattr(stacked, k) for k in ("params", "obs_stats", "variant", "iteration")}))
+    save_policies(only / POLICIES_FILE, stacked)
     for where in (str(only), str(only / POLICIES_FILE)):
         for run in (("latent_only", 0), ("proposed", 1)):
             fn, info = load_policy(where, run=run, seeds=2, envs=4)  # envs cannot be checked there: ignored
