@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import subprocess
 import time
@@ -179,18 +180,24 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     state = init_sweep(trainer, [(v, i) for i, v in enumerate(names)])
     chunk = jax.jit(jax.vmap(trainer.train_chunk))
     t0 = time.perf_counter()
+    if profile_dir and runs == 1:  # keep the compiled program's HLO: experiments.profile_summary maps ops to source
+        jax.config.update("jax_traceback_in_locations_limit", 1000)  # whole stacks (default: the innermost 10 frames)
+        chunk = chunk.lower(state).compile()
+        os.makedirs(profile_dir, exist_ok=True)
+        with open(os.path.join(profile_dir, "hlo.txt"), "w") as fh:
+            fh.write(chunk.as_text())
     state, _ = chunk(state)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if profile_dir and runs == 1:  # a jax.profiler trace of one steady-state chunk (TensorBoard / Perfetto)
-        with jax.profiler.trace(profile_dir):
+    state, _ = chunk(state)
+    jax.block_until_ready(state)
+    dt = time.perf_counter() - t0
+    if profile_dir and runs == 1:  # then a jax.profiler trace of one more chunk (TensorBoard / Perfetto), untimed
+        with jax.profiler.trace(profile_dir, create_perfetto_trace=True):
             state, _ = chunk(state)
             jax.block_until_ready(state)
-    else:
-        state, _ = chunk(state)
-        jax.block_until_ready(state)
-    dt = time.perf_counter() - t0
+        print(f"[benchmark] trace and HLO in {profile_dir}: python -m experiments.profile_summary {profile_dir}", flush=True)
     sps = runs * num_envs * cfg.num_steps * iterations / dt
     return [{"layer": _label(f"train iteration ({runs} run{'s' if runs > 1 else ''})", spec), "batch": num_envs * runs,
                  "compile_s": compile_s, "steps_per_s": sps, "peak_mem_mb": _peak_memory_mb()}]

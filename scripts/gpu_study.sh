@@ -23,6 +23,7 @@
 #   bench     experiments.benchmark (env, rollout, train and its splits: the critic inside the env loop, 1 epoch,
 #             bf16 matmuls) and brax's PPO
 #             (2026-12-16 with float32 matmuls too: the benchmark's share of 510 s ended before its train row).
+#   profile   a jax.profiler trace of one training chunk, summarised by Python source (experiments.profile_summary).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
@@ -97,6 +98,14 @@ case "$PHASE" in
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;
-  *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench)"; exit 2 ;;
+  profile)
+    # a jax.profiler trace of one training chunk (1 run, PROFILE_ENVS envs) with the env rows of the same card,
+    # summarised by source (experiments.profile_summary); the trace itself stays on the machine (~100 MB)
+    log "profile"
+    timeout $(( $(left) - 40 )) python -m experiments.benchmark --only env,train --env-batch ${PROFILE_ENVS:-4096} \
+      --train-envs ${PROFILE_ENVS:-4096} --sweep 1 --profile runs/profile --out runs/benchmark_profile.json 2>&1 | quiet | tee runs/profile.log
+    python -m experiments.profile_summary runs/profile --top 30 2>&1 | quiet | tee -a runs/profile.log
+    pack results_profile runs/benchmark_profile.json runs/profile.log runs/profile/profile_summary.json runs/profile/profile_summary.csv ;;
+  *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench | profile)"; exit 2 ;;
 esac
 log "done"
