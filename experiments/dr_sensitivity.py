@@ -9,7 +9,9 @@ off (``RandomizationConfig.off()``: nominal masses, gains, no latency, no sensor
 off alone, the rest on). Per item and command: the mean speed error
 |v_xy − v_cmd| per step (omega.evaluation), and the steady offsets of v_x − v_cmd and v_y (mean
 over the episode after the first ``--settle`` seconds, in the yaw frame; mean ± std across
-episodes, i.e. across the random draws of that item). Writes ``dr_sensitivity.json``, ``.csv`` and
+episodes, i.e. across the random draws of that item), and the same offsets of the policy's own
+velocity estimate (an offset that the estimate shows too is one the policy sees and leaves
+uncorrected; one it does not show is the estimator's). Writes ``dr_sensitivity.json``, ``.csv`` and
 a bar chart ``dr_sensitivity.png`` into ``--out``.
 """
 
@@ -105,6 +107,7 @@ def main(argv=None):
     p.add_argument("--settle", type=float, default=DEFAULT_SETTLE_S, help="seconds left out of the offsets")
     p.add_argument("--planar", action="store_true", help="the 2D mode (x–z plane)")
     p.add_argument("--leave-one-out", action="store_true", help="also every item off alone, the rest on ('all but ITEM')")
+    p.add_argument("--items", default=None, help="comma list of the settings to run (e.g. none,all; default: every one)")
     p.add_argument("--out", default="runs/dr_sensitivity")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.seconds <= a.settle:
@@ -113,6 +116,12 @@ def main(argv=None):
     info = load_policy_or_exit(a.policy, (a.variant, a.seed), a.preset, "dr_sensitivity")
     commands = [float(c) for c in a.commands.split(",")]
     configs = item_configs(RandomizationConfig(), RandomizationConfig.off(), a.leave_one_out)
+    if a.items:
+        wanted = [x.strip() for x in a.items.split(",") if x.strip()]
+        unknown = [x for x in wanted if x not in configs]
+        if unknown:
+            raise SystemExit(f"[dr_sensitivity] unknown --items {unknown}; choose from {list(configs)}")
+        configs = {k: configs[k] for k in wanted}
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.episodes)])
     rows = []
     for item, rz in configs.items():
@@ -126,15 +135,19 @@ def main(argv=None):
             cmd = np.array([c, 0.0], np.float32)
             r = ev(info["params"], info["obs_stats"], info["variant"], jnp.asarray(cmd), jnp.float32(a.period), keys)
             tr = r["trace"]
-            off = offsets(np.asarray(tr["base_lin_vel"]), np.asarray(tr["alive"]), cmd, int(round(a.settle / dt)))
+            alive, settle = np.asarray(tr["alive"]), int(round(a.settle / dt))
+            off = offsets(np.asarray(tr["base_lin_vel"]), alive, cmd, settle)
+            est = offsets(np.asarray(tr["velocity_estimate"]), alive, cmd, settle)  # the offsets the policy itself sees
             rows.append({"item": item, "command": c, "speed_error": float(np.mean(r["speed_error"])),
                          "survived": float(np.mean(r["survived"])),
                          "vx_offset_mean": float(np.mean(off["vx_offset"])), "vx_offset_std": float(np.std(off["vx_offset"])),
-                         "vy_offset_mean": float(np.mean(off["vy_offset"])), "vy_offset_std": float(np.std(off["vy_offset"]))})
+                         "vy_offset_mean": float(np.mean(off["vy_offset"])), "vy_offset_std": float(np.std(off["vy_offset"])),
+                         "vx_est_offset_mean": float(np.mean(est["vx_offset"])), "vy_est_offset_mean": float(np.mean(est["vy_offset"]))})
         mine = [x for x in rows if x["item"] == item]
         print(f"[dr_sensitivity] {item:26s} speed error " + " ".join(f"{x['command']:+.2f}:{x['speed_error']:.3f}" for x in mine)
               + " | v_x offset " + " ".join(f"{x['vx_offset_mean']:+.3f}±{x['vx_offset_std']:.3f}" for x in mine)
               + " | v_y " + " ".join(f"{x['vy_offset_mean']:+.3f}±{x['vy_offset_std']:.3f}" for x in mine)
+              + " | estimated v_x, v_y offsets " + " ".join(f"{x['vx_est_offset_mean']:+.3f},{x['vy_est_offset_mean']:+.3f}" for x in mine)
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -99,10 +99,10 @@ case "$PHASE" in
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;
   profile)
-    # a jax.profiler trace of one training chunk (1 run, PROFILE_ENVS envs) with the env rows of the same card,
+    # a jax.profiler trace of one training chunk (1 run, PROFILE_ENVS envs; PROFILE_ONLY=env,train adds the env rows),
     # summarised by source (experiments.profile_summary); the trace itself stays on the machine (~100 MB)
     log "profile"
-    timeout $(( $(left) - 40 )) python -m experiments.benchmark --only env,train --env-batch ${PROFILE_ENVS:-4096} \
+    timeout $(( $(left) - 40 )) python -m experiments.benchmark --only ${PROFILE_ONLY:-train} --env-batch ${PROFILE_ENVS:-4096} \
       --train-envs ${PROFILE_ENVS:-4096} --sweep 1 --profile runs/profile --out runs/benchmark_profile.json 2>&1 | quiet | tee runs/profile.log
     python -m experiments.profile_summary runs/profile --top 30 2>&1 | quiet | tee -a runs/profile.log
     pack results_profile runs/benchmark_profile.json runs/profile.log runs/profile/profile_summary.json runs/profile/profile_summary.csv ;;

@@ -1,6 +1,7 @@
 """Experiment helpers that compute reported numbers: checked on synthetic signals with known answers."""
 
 import numpy as np
+import pytest
 
 from experiments.perturbation import recovery_time, summarize_recoveries
 
@@ -101,6 +102,14 @@ def test_preset_stages_scale_with_the_chunk_count():
     assert preset_env_from(PRESETS["cpu"]) == []
     # the specs are what --env-from accepts
     assert parse_env_from(preset_env_from({**paper, "num_chunks": 4}), 4) == [(3, ["rewards.weights.tracking_lin_vel=6.0"])]
+
+
+def test_dr_sensitivity_rejects_an_unknown_item():
+    """--items names settings of item_configs; a typo is a clear error before any evaluation."""
+    from experiments import dr_sensitivity
+
+    with pytest.raises(SystemExit, match="unknown --items .*fricton"):
+        dr_sensitivity.main(["--policy", "docs/policies/ablation_paper400_proposed_seed0.npz", "--items", "all,fricton"])
 
 
 def test_dr_sensitivity_items_and_offsets():
