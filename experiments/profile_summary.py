@@ -41,7 +41,7 @@ PHASES: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("returns (GAE)", ("omega/agents/gae.py",)),
     ("update: losses, gradients, optimizer", ("sgd_step", "omega/agents/losses.py", "optax/")),
 )
-XLA_INSERTED = "XLA-inserted ops without a Python source (copies of loop carries, ...)"
+XLA_INSERTED = "no op-level source: ops that XLA inserted or rewrote (loop-carry copies, merged matmuls)"
 OTHER_PHASE = "other training-loop code (scan carries, metrics)"
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
@@ -54,6 +54,7 @@ _TABLE_ROW = re.compile(r"^(\d+)\s+(.*)$")
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{$")
 _CALLS = re.compile(r"\bcalls=([%\w.\-, ]+?)(?:,\s*\w+=|$)")
 # Opcodes whose cost dominates a fusion that holds them: a fusion's time goes to their stacks.
+INHERIT_DEPTH = 12  # how far up the operands an op without a source looks for one
 HEAVY_OPCODES = frozenset({"dot", "convolution", "custom-call", "cholesky", "triangular-solve", "fft"})
 
 
@@ -84,6 +85,21 @@ def _opcode(rhs: str) -> str:
     return m.group(1) if m else ""
 
 
+def _operands(rhs: str) -> List[str]:
+    """The operand names of an HLO instruction's right-hand side (inside ``opcode( ... )``)."""
+    op = _opcode(rhs)
+    i = rhs.find(op + "(") if op else -1
+    if i < 0:
+        return []
+    depth, j = 0, i + len(op)
+    for j in range(i + len(op), len(rhs)):
+        depth += rhs[j] == "("
+        depth -= rhs[j] == ")"
+        if depth == 0:
+            break
+    return re.findall(r"%([\w.\-]+)", rhs[i + len(op):j + 1])
+
+
 Stack = List[Tuple[str, str, int]]
 
 
@@ -95,9 +111,15 @@ class HloIndex:
     function, line)``) over which an event of instruction ``name`` is split in equal parts: for a
     fusion, the stacks of the instructions fused into it (its matmuls/convolutions/custom calls only,
     where it has any, since those dominate its time), else the instruction's own stack.
-    ``containers`` are the instructions whose events enclose other events (while loops, ...)."""
+    ``containers`` are the instructions whose events enclose other events (while loops, ...).
+    An instruction that XLA wrote itself (a loop-carry copy, a matmul that a pass rewrote) has no
+    ``op_name`` in its metadata, and its stack, where it has one, is only the program's outer
+    frames: it takes the stacks of the first of its operands (through bitcasts, tuple elements, ...)
+    that has any, i.e. it is charged to the code whose output it copies or computes from, and is
+    listed in ``inherited``; with no such operand it has no source."""
     stacks: Dict[str, List[Stack]]
     containers: frozenset
+    inherited: frozenset = frozenset()
 
 
 def parse_hlo(hlo_text: str) -> HloIndex:
@@ -109,6 +131,7 @@ def parse_hlo(hlo_text: str) -> HloIndex:
     current = None
     comp = None
     instrs: Dict[str, Tuple[str, str, int, List[str]]] = {}  # name -> (computation, opcode, frame id, called comps)
+    operands: Dict[str, List[str]] = {}
     members: Dict[str, List[str]] = defaultdict(list)  # computation -> its instructions
     for line in hlo_text.splitlines():
         s = line.strip()
@@ -129,11 +152,12 @@ def parse_hlo(hlo_text: str) -> HloIndex:
         if m and comp is not None:
             rhs = m.group(2)
             meta = _METADATA.search(rhs)
-            f = _FRAME_ID.search(meta.group(1)) if meta else None
+            f = _FRAME_ID.search(meta.group(1)) if meta and "op_name=" in meta.group(1) else None
             calls = _CALLS.search(rhs)
             instrs[m.group(1)] = (comp, _opcode(rhs), int(f.group(1)) if f else 0,
                                   [c.strip().lstrip("%") for c in calls.group(1).split(",")] if calls else [])
             members[comp].append(m.group(1))
+            operands[m.group(1)] = _operands(rhs)
 
     def field(entry: str, name: str) -> int:
         m = re.search(rf"{name}=(\d+)", entry)
@@ -185,7 +209,28 @@ def parse_hlo(hlo_text: str) -> HloIndex:
                 continue
         if fid:
             result[name] = [stack(fid)]
-    return HloIndex(stacks=result, containers=frozenset(n for n, v in instrs.items() if v[1] in CONTAINER_OPCODES))
+    inherited = set()
+
+    def producer_stacks(name: str, depth: int = 0) -> List[Stack]:
+        """The stacks of the first operand (through operands of operands) that has any."""
+        if name in result:
+            return result[name]
+        if depth >= INHERIT_DEPTH:
+            return []
+        for o in operands.get(name, ()):
+            got = producer_stacks(o, depth + 1)
+            if got:
+                return got
+        return []
+
+    for name, (_, op, _, _) in instrs.items():  # ops that XLA wrote: charged to what they compute from
+        if name not in result and op not in ("parameter", "constant", "tuple", "get-tuple-element", "bitcast"):
+            got = producer_stacks(name)
+            if got:
+                result[name] = got
+                inherited.add(name)
+    return HloIndex(stacks=result, containers=frozenset(n for n, v in instrs.items() if v[1] in CONTAINER_OPCODES),
+                    inherited=frozenset(inherited))
 
 
 def load_op_events(trace_path: str, module: str | None = None) -> List[Dict]:
@@ -235,7 +280,8 @@ def summarize(events: Iterable[Dict], index: HloIndex) -> Dict:
     (innermost frame); an event is split equally over its instruction's stacks (``HloIndex``).
     Container ops (while loops, ...) are left out: their events enclose their bodies'.
 
-    Returns ``{"op_ms", "span_ms", "busy_fraction", "events", "by_phase", "by_stage", "by_file"}``, the tables
+    Returns ``{"op_ms", "span_ms", "busy_fraction", "inherited_share", "events", "by_phase", "by_stage",
+    "by_file"}`` (``inherited_share``: of the op time, the part charged through operands), the tables
     lists of ``{"name", "ms", "share", "events"}`` sorted by time (``events`` counts an event once per
     row it is charged to). ``span_ms`` runs from the first op's start to the last op's end;
     ``busy_fraction`` is the union of the op intervals over it."""
@@ -243,7 +289,7 @@ def summarize(events: Iterable[Dict], index: HloIndex) -> Dict:
     by_phase: Dict[str, List[float]] = defaultdict(lambda: [0.0, 0])
     by_stage: Dict[str, List[float]] = defaultdict(lambda: [0.0, 0])
     by_file: Dict[str, List[float]] = defaultdict(lambda: [0.0, 0])
-    total = 0.0
+    total = inherited = 0.0
     for e in events:
         stacks = index.stacks.get(e["op"]) or [[]]
         part = e["dur"] / len(stacks)
@@ -254,6 +300,7 @@ def summarize(events: Iterable[Dict], index: HloIndex) -> Dict:
             for key in set(keys):
                 table[key][1] += 1
         total += e["dur"]
+        inherited += e["dur"] if e["op"] in index.inherited else 0.0
     busy = 0.0
     end = None
     for s, d in sorted((e["ts"], e["dur"]) for e in events):  # union of intervals
@@ -270,6 +317,7 @@ def summarize(events: Iterable[Dict], index: HloIndex) -> Dict:
                 for k, v in sorted(table.items(), key=lambda kv: -kv[1][0])]
 
     return {"op_ms": total / 1e3, "span_ms": span / 1e3, "busy_fraction": (busy / span if span else 0.0),
+            "inherited_share": (inherited / total if total else 0.0),
             "events": len(events), "by_phase": rows(by_phase), "by_stage": rows(by_stage), "by_file": rows(by_file)}
 
 
@@ -314,7 +362,8 @@ def main(argv=None):
             for r in summary[table]:
                 w.writerow([table, r["name"], f"{r['ms']:.3f}", f"{r['share']:.4f}", r["events"]])
     print(f"[profile_summary] {summary['events']} op events, {summary['op_ms']:.1f} ms op time over a "
-          f"{summary['span_ms']:.1f} ms span (ops busy {summary['busy_fraction']:.0%} of it)")
+          f"{summary['span_ms']:.1f} ms span (ops busy {summary['busy_fraction']:.0%} of it); "
+          f"{summary['inherited_share']:.0%} of the op time is of ops that XLA wrote, charged to their operands' source")
     for table, title in (("by_phase", "phase"), ("by_stage", "innermost project frame"), ("by_file", "innermost source file")):
         print(f"\n{title:78s}      ms   share")
         for r in summary[table][:a.top]:

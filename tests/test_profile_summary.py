@@ -31,7 +31,9 @@ ENTRY %main () -> f32[] {
   %fusion.2 = f32[8]{0} fusion(%fusion.1), kind=kLoop, calls=%c2, metadata={op_name="jit(toy)/solve" stack_frame_id=2}
   %while.3 = (f32[8]{0}, s32[]) while(%t), condition=%cond, body=%body, metadata={op_name="jit(toy)/while" stack_frame_id=1}
   %dot.4 = f32[8]{0} dot(%fusion.2, %fusion.2), metadata={op_name="jit(toy)/dot" stack_frame_id=3}
-  ROOT %copy.5 = f32[8]{0} copy(%dot.4)
+  %copy.5 = f32[8]{0} copy(%dot.4)
+  %p.0 = f32[8]{0} parameter(0)
+  ROOT %copy.6 = f32[8]{0} copy(%p.0), metadata={stack_frame_id=3}
 }
 """
 
@@ -39,7 +41,7 @@ ENTRY %main () -> f32[] {
 def _events():
     # (op, ts, dur) in microseconds; the while event encloses fusion.1 and fusion.2
     rows = [("fusion.1", 0.0, 10.0), ("fusion.2", 10.0, 30.0), ("while.3", 0.0, 45.0),
-            ("dot.4", 50.0, 20.0), ("copy.5", 60.0, 5.0), ("fusion.2", 100.0, 30.0)]
+            ("dot.4", 50.0, 20.0), ("copy.5", 60.0, 5.0), ("fusion.2", 100.0, 30.0), ("copy.6", 62.0, 4.0)]
     return [{"op": o, "module": "jit_toy", "ts": t, "dur": d} for o, t, d in rows]
 
 
@@ -48,25 +50,29 @@ def test_stacks_follow_the_parent_chain_outermost_first():
     assert idx.stacks["fusion.2"] == [[("omega/physics/env.py", "HopperEnv.step", 10),
                                        ("mujoco/mjx/_src/solver.py", "solve", 20)]]
     assert idx.stacks["dot.4"] == [[("omega/agents/train.py", "make_trainer.<locals>.sgd_step", 30)]]
-    assert "copy.5" not in idx.stacks  # no metadata: no stack
+    # XLA's own ops (no op_name): copy.5 takes its operand's stack; copy.6 copies a parameter (no
+    # source), and its bare stack_frame_id is not trusted
+    assert idx.stacks["copy.5"] == idx.stacks["dot.4"] and idx.inherited == {"copy.5"}
+    assert "copy.6" not in idx.stacks
     assert idx.containers == {"while.3"}
 
 
 def test_summary_sums_match_a_hand_count():
     s = ps.summarize(_events(), ps.parse_hlo(HLO))
     # the while event (45 us) is left out: its body's events are counted themselves
-    assert s["events"] == 5 and s["op_ms"] == pytest.approx((10 + 30 + 20 + 5 + 30) / 1e3)
+    assert s["events"] == 6 and s["op_ms"] == pytest.approx((10 + 30 + 20 + 5 + 30 + 4) / 1e3)
+    assert s["inherited_share"] == pytest.approx(5 / 99)
     files = {r["name"]: r["ms"] for r in s["by_file"]}
     assert files == pytest.approx({"mujoco/mjx/_src/solver.py": 0.060, "omega/physics/env.py": 0.010,
-                                   "omega/agents/train.py": 0.020, ps.UNATTRIBUTED: 0.005})
+                                   "omega/agents/train.py": 0.025, ps.UNATTRIBUTED: 0.004})
     stages = {r["name"]: r["ms"] for r in s["by_stage"]}
     assert stages["omega/physics/env.py:HopperEnv.step"] == pytest.approx(0.070)  # MJX charged to its caller
     phases = {r["name"]: r["ms"] for r in s["by_phase"]}
     assert phases["MJX physics (mjx.step)"] == pytest.approx(0.060)
     assert phases["environment code (torque map, observations, rewards, randomization, resets)"] == pytest.approx(0.010)
-    assert phases["update: losses, gradients, optimizer"] == pytest.approx(0.020)
-    assert phases[ps.XLA_INSERTED] == pytest.approx(0.005)
-    # intervals [0,40] [50,70] [100,130] (copy inside dot): 90 us busy over a 130 us span
+    assert phases["update: losses, gradients, optimizer"] == pytest.approx(0.025)
+    assert phases[ps.XLA_INSERTED] == pytest.approx(0.004)
+    # intervals [0,40] [50,70] [100,130] (the copies inside the dot's): 90 us busy over a 130 us span
     assert s["span_ms"] == pytest.approx(0.130) and s["busy_fraction"] == pytest.approx(90 / 130)
 
 
