@@ -122,6 +122,26 @@ def test_ik_matches_independent_constraint():
         np.testing.assert_allclose(np.linalg.norm(xi - np_knees(qi), axis=1), d, atol=5e-6)
 
 
+def test_the_legs_mirror_symmetry_is_fore_aft_only():
+    """The chains sit at 90°, 210°, 330° about z, so the mechanism's mirror planes hold z and a
+    chain: x -> -x maps IK to the same angles with motors 2 and 3 swapped; y -> -y is no symmetry
+    (its angles are no permutation of the original ones). docs/results.md relies on this."""
+    rng = np.random.default_rng(7)
+    x = np.stack([rng.uniform(-0.05, 0.05, 300), rng.uniform(-0.05, 0.05, 300), rng.uniform(-0.45, -0.35, 300)], 1)
+    q = np.asarray(ik(jnp.asarray(x)))
+    qx = np.asarray(ik(jnp.asarray(x * np.array([-1.0, 1.0, 1.0]))))
+    qy = np.asarray(ik(jnp.asarray(x * np.array([1.0, -1.0, 1.0]))))
+    ok = np.all(np.isfinite(q) & np.isfinite(qx) & np.isfinite(qy), axis=1)
+    assert ok.mean() > 0.9
+    np.testing.assert_allclose(qx[ok], q[ok][:, [0, 2, 1]], atol=1e-5)
+    # y -> -y maps polar angle θ to -θ; that is a symmetry image of θ (a rotation by 120° k) only
+    # where θ is a multiple of 60°, so away from those rays the angles must differ
+    theta = np.degrees(np.arctan2(x[:, 1], x[:, 0]))
+    off_rays = (np.abs((theta + 30.0) % 60.0 - 30.0) > 15.0) & (np.hypot(x[:, 0], x[:, 1]) > 0.01)
+    gap = np.min(np.abs(np.sort(qy, 1) - np.sort(q, 1)).max(1)[ok & off_rays])
+    assert gap > 1e-3
+
+
 def test_jacobian_against_implicit_differentiation():
     q = random_q(200, seed=3)
     jp = np.asarray(jacobian(jnp.asarray(q)), dtype=np.float64)
