@@ -53,8 +53,9 @@ _FRAME_ID = re.compile(r"stack_frame_id=(\d+)")
 _TABLE_ROW = re.compile(r"^(\d+)\s+(.*)$")
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{$")
 _CALLS = re.compile(r"\bcalls=([%\w.\-, ]+?)(?:,\s*\w+=|$)")
-# Opcodes whose cost dominates a fusion that holds them: a fusion's time goes to their stacks.
+DEVICE_PROCESS_TAGS = ("/device:GPU", "/device:TPU")  # process names of accelerator streams in a trace
 INHERIT_DEPTH = 12  # how far up the operands an op without a source looks for one
+# Opcodes whose cost dominates a fusion that holds them: a fusion's time goes to their stacks.
 HEAVY_OPCODES = frozenset({"dot", "convolution", "custom-call", "cholesky", "triangular-solve", "fft"})
 
 
@@ -235,16 +236,20 @@ def parse_hlo(hlo_text: str) -> HloIndex:
 
 def load_op_events(trace_path: str, module: str | None = None) -> List[Dict]:
     """The op events of a Chrome/Perfetto trace (``*.trace.json.gz`` or ``perfetto_trace.json.gz``):
-    complete events (``ph == "X"``) whose args name an ``hlo_op``, optionally only those of the HLO
-    module ``module``. Each is ``{"op", "module", "ts", "dur"}`` with times in microseconds."""
+    complete events (``ph == "X"``) whose args name an ``hlo_op``, only those of accelerator
+    processes where the trace has any, optionally only those of the HLO module ``module``. Each is ``{"op", "module", "ts", "dur"}`` with times in microseconds."""
     opener = gzip.open if trace_path.endswith(".gz") else open
     with opener(trace_path, "rt") as fh:
         data = json.load(fh)
     events = data["traceEvents"] if isinstance(data, dict) else data
+    # An accelerator's trace also has host threads that may name the op they launch: where device
+    # processes exist ("/device:GPU:0", ...), only their events count (a kernel once, not twice).
+    device_pids = {e.get("pid") for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
+                   and any(tag in str((e.get("args") or {}).get("name", "")) for tag in DEVICE_PROCESS_TAGS)}
     out = []
     for e in events:
         args = e.get("args") or {}
-        if e.get("ph") != "X" or "hlo_op" not in args:
+        if e.get("ph") != "X" or "hlo_op" not in args or (device_pids and e.get("pid") not in device_pids):
             continue
         if module is not None and args.get("hlo_module") not in (module, None):
             continue

@@ -86,6 +86,13 @@ def test_trace_events_are_read_and_filtered_by_module(tmp_path):
         json.dump({"traceEvents": ev}, fh)
     got = ps.load_op_events(str(path), ps.hlo_module_name(HLO))
     assert got == [{"op": "dot.4", "module": "jit_toy", "ts": 1.0, "dur": 2.0}]
+    # with a GPU process in the trace, a host thread's event that names the same op is not counted
+    gpu = [{"ph": "M", "pid": 7, "name": "process_name", "args": {"name": "/device:GPU:0 (NVIDIA H100)"}},
+           {"ph": "X", "pid": 7, "ts": 5.0, "dur": 3.0, "name": "loop_fusion", "args": {"hlo_op": "dot.4", "hlo_module": "jit_toy"}},
+           {"ph": "X", "pid": 1, "ts": 4.0, "dur": 8.0, "name": "thunk", "args": {"hlo_op": "dot.4", "hlo_module": "jit_toy"}}]
+    with gzip.open(path, "wt") as fh:
+        json.dump({"traceEvents": gpu}, fh)
+    assert ps.load_op_events(str(path), "jit_toy") == [{"op": "dot.4", "module": "jit_toy", "ts": 5.0, "dur": 3.0}]
     with pytest.raises(FileNotFoundError, match="no jax.profiler trace"):
         ps.find_trace(str(tmp_path / "empty"))
 
