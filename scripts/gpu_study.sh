@@ -24,6 +24,11 @@
 #             bf16 matmuls) and brax's PPO
 #             (2026-12-16 with float32 matmuls too: the benchmark's share of 510 s ended before its train row).
 #   profile   a jax.profiler trace of one training chunk, summarised by Python source (experiments.profile_summary).
+# A policies file too big to carry beside the wheels (the 15-run file is 26 MB; carry is 64 MiB with the
+# ~21 MB working tree and ~39 MB of wheels): split it, `head -c 5000000 F > runs/xfer/part1` and
+# `tail -c +5000001 F > runs/xfer/part2`, carry .whl + runs/xfer/part1 in one call and runs/xfer/part2 in
+# the next (ignored paths stay on a warm machine), then `cat runs/xfer/part1 runs/xfer/part2 > F` and
+# ABL_ARGS="--init-from F" (prepared 2026-12-16 for the paper preset's second half; no machine came).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
