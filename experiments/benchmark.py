@@ -68,10 +68,11 @@ def bench_kin(batches):
     return rows
 
 
-def bench_env(batches, steps: int = 20, closed_chain: bool = False):
+def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bool = False):
     """Raw ``mjx.step`` (× the substeps of one control step) and the env step at each batch size,
     for HopperEnv (the serial template) or, with ``closed_chain``, ClosedChainEnv (row 3 of the
-    transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps)."""
+    transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps); with ``no_reset`` also the
+    env step without its auto-reset (``step_no_reset``: what the per-step reset costs)."""
     from mujoco import mjx
 
     from omega.physics.config import EnvConfig
@@ -102,6 +103,12 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False):
 
             return jax.lax.scan(body, s, None, length=steps)[0]
 
+        def envstep_no_reset(s):  # the same step without the auto-reset (a fresh reset computed every step)
+            def body(c, _):
+                return jax.vmap(env.step_no_reset)(c, actions), None
+
+            return jax.lax.scan(body, s, None, length=steps)[0]
+
         raw_j, env_j = jax.jit(raw), jax.jit(envstep)
         c_raw, t_raw = _timeit(raw_j, state.data, repeats=3)
         c_env, t_env = _timeit(env_j, state, repeats=3)
@@ -110,6 +117,11 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False):
         rows.append({"layer": tag + "mjx.step (x%d substeps)" % nsub, "batch": n, "compile_s": c_raw, "steps_per_s": raw_sps, "ratio": 1.0})
         rows.append({"layer": tag + "env.step", "batch": n, "compile_s": c_env, "steps_per_s": env_sps, "ratio": env_sps / raw_sps,
                      "peak_mem_mb": _peak_memory_mb()})
+        if no_reset:
+            c_nr, t_nr = _timeit(jax.jit(envstep_no_reset), state, repeats=3)
+            nr_sps = n * steps / t_nr
+            rows.append({"layer": tag + "env.step_no_reset (no auto-reset)", "batch": n, "compile_s": c_nr, "steps_per_s": nr_sps,
+                         "ratio": nr_sps / raw_sps, "peak_mem_mb": _peak_memory_mb()})
     return rows
 
 
@@ -246,7 +258,7 @@ def main(argv=None):
     if "kin" in only:
         add(bench_kin([int(b) for b in a.kin_batch.split(",")]))
     if "env" in only:
-        add(bench_env(batches))
+        add(bench_env(batches, no_reset=True))
     raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
     def ratio(new_rows):  # each row against raw stepping at the same total batch, where measured
         for r in new_rows:

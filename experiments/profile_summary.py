@@ -53,6 +53,7 @@ _FRAME_ID = re.compile(r"stack_frame_id=(\d+)")
 _TABLE_ROW = re.compile(r"^(\d+)\s+(.*)$")
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{$")
 _CALLS = re.compile(r"\bcalls=([%\w.\-, ]+?)(?:,\s*\w+=|$)")
+_SUBCOMPUTATIONS = re.compile(r"\b(?:body|condition|to_apply|true_computation|false_computation)=%?([\w.\-]+)")
 DEVICE_PROCESS_TAGS = ("/device:GPU", "/device:TPU")  # process names of accelerator streams in a trace
 INHERIT_DEPTH = 12  # how far up the operands an op without a source looks for one
 # Opcodes whose cost dominates a fusion that holds them: a fusion's time goes to their stacks.
@@ -116,8 +117,10 @@ class HloIndex:
     An instruction that XLA wrote itself (a loop-carry copy, a matmul that a pass rewrote) has no
     ``op_name`` in its metadata, and its stack, where it has one, is only the program's outer
     frames: it takes the stacks of the first of its operands (through bitcasts, tuple elements, ...)
-    that has any, i.e. it is charged to the code whose output it copies or computes from, and is
-    listed in ``inherited``; with no such operand it has no source."""
+    that has any, i.e. it is charged to the code whose output it copies or computes from; with no
+    such operand (a copy of a loop's carried parameter), those of the nearest loop or branch
+    instruction that runs its computation. Such ops are listed in ``inherited``; with neither they
+    have no source."""
     stacks: Dict[str, List[Stack]]
     containers: frozenset
     inherited: frozenset = frozenset()
@@ -133,6 +136,7 @@ def parse_hlo(hlo_text: str) -> HloIndex:
     comp = None
     instrs: Dict[str, Tuple[str, str, int, List[str]]] = {}  # name -> (computation, opcode, frame id, called comps)
     operands: Dict[str, List[str]] = {}
+    caller: Dict[str, str] = {}  # computation -> the instruction (while, conditional, ...) that runs it
     members: Dict[str, List[str]] = defaultdict(list)  # computation -> its instructions
     for line in hlo_text.splitlines():
         s = line.strip()
@@ -159,6 +163,8 @@ def parse_hlo(hlo_text: str) -> HloIndex:
                                   [c.strip().lstrip("%") for c in calls.group(1).split(",")] if calls else [])
             members[comp].append(m.group(1))
             operands[m.group(1)] = _operands(rhs)
+            for sub in _SUBCOMPUTATIONS.findall(rhs):  # a loop body, a branch, ...: called by this instruction
+                caller.setdefault(sub, m.group(1))
 
     def field(entry: str, name: str) -> int:
         m = re.search(rf"{name}=(\d+)", entry)
@@ -224,9 +230,20 @@ def parse_hlo(hlo_text: str) -> HloIndex:
                 return got
         return []
 
-    for name, (_, op, _, _) in instrs.items():  # ops that XLA wrote: charged to what they compute from
+    def enclosing_stacks(name: str) -> List[Stack]:
+        """The stacks of the nearest instruction (a while loop, ...) that runs this one's computation."""
+        comp, seen = instrs[name][0], set()
+        while comp in caller and comp not in seen:
+            seen.add(comp)
+            outer = caller[comp]
+            if outer in result:
+                return result[outer]
+            comp = instrs[outer][0]
+        return []
+
+    for name, (_, op, _, _) in instrs.items():  # ops that XLA wrote: charged to what they compute from,
         if name not in result and op not in ("parameter", "constant", "tuple", "get-tuple-element", "bitcast"):
-            got = producer_stacks(name)
+            got = producer_stacks(name) or enclosing_stacks(name)  # else to the loop that runs them
             if got:
                 result[name] = got
                 inherited.add(name)

@@ -26,6 +26,10 @@ StackFrames
 1 {file_location_id=1 parent_frame_id=1}
 2 {file_location_id=2 parent_frame_id=2}
 3 {file_location_id=3 parent_frame_id=1}
+%body (pb: f32[8]) -> f32[8] {
+  %pb = f32[8]{0} parameter(0)
+  ROOT %copy.7 = f32[8]{0} copy(%pb)
+}
 ENTRY %main () -> f32[] {
   %fusion.1 = f32[8]{0} fusion(), kind=kLoop, calls=%c1, metadata={op_name="jit(toy)/step" stack_frame_id=1}
   %fusion.2 = f32[8]{0} fusion(%fusion.1), kind=kLoop, calls=%c2, metadata={op_name="jit(toy)/solve" stack_frame_id=2}
@@ -41,7 +45,8 @@ ENTRY %main () -> f32[] {
 def _events():
     # (op, ts, dur) in microseconds; the while event encloses fusion.1 and fusion.2
     rows = [("fusion.1", 0.0, 10.0), ("fusion.2", 10.0, 30.0), ("while.3", 0.0, 45.0),
-            ("dot.4", 50.0, 20.0), ("copy.5", 60.0, 5.0), ("fusion.2", 100.0, 30.0), ("copy.6", 62.0, 4.0)]
+            ("dot.4", 50.0, 20.0), ("copy.5", 60.0, 5.0), ("fusion.2", 100.0, 30.0), ("copy.6", 62.0, 4.0),
+            ("copy.7", 80.0, 2.0)]
     return [{"op": o, "module": "jit_toy", "ts": t, "dur": d} for o, t, d in rows]
 
 
@@ -50,9 +55,11 @@ def test_stacks_follow_the_parent_chain_outermost_first():
     assert idx.stacks["fusion.2"] == [[("omega/physics/env.py", "HopperEnv.step", 10),
                                        ("mujoco/mjx/_src/solver.py", "solve", 20)]]
     assert idx.stacks["dot.4"] == [[("omega/agents/train.py", "make_trainer.<locals>.sgd_step", 30)]]
-    # XLA's own ops (no op_name): copy.5 takes its operand's stack; copy.6 copies a parameter (no
+    # XLA's own ops (no op_name): copy.5 takes its operand's stack; copy.7, a copy of a loop body's
+    # parameter, that of the loop that runs the body; copy.6 copies the entry's parameter (no
     # source), and its bare stack_frame_id is not trusted
-    assert idx.stacks["copy.5"] == idx.stacks["dot.4"] and idx.inherited == {"copy.5"}
+    assert idx.stacks["copy.5"] == idx.stacks["dot.4"] and idx.stacks["copy.7"] == [[("omega/physics/env.py", "HopperEnv.step", 10)]]
+    assert idx.inherited == {"copy.5", "copy.7"}
     assert "copy.6" not in idx.stacks
     assert idx.containers == {"while.3"}
 
@@ -60,20 +67,20 @@ def test_stacks_follow_the_parent_chain_outermost_first():
 def test_summary_sums_match_a_hand_count():
     s = ps.summarize(_events(), ps.parse_hlo(HLO))
     # the while event (45 us) is left out: its body's events are counted themselves
-    assert s["events"] == 6 and s["op_ms"] == pytest.approx((10 + 30 + 20 + 5 + 30 + 4) / 1e3)
-    assert s["inherited_share"] == pytest.approx(5 / 99)
+    assert s["events"] == 7 and s["op_ms"] == pytest.approx((10 + 30 + 20 + 5 + 30 + 4 + 2) / 1e3)
+    assert s["inherited_share"] == pytest.approx(7 / 101)
     files = {r["name"]: r["ms"] for r in s["by_file"]}
-    assert files == pytest.approx({"mujoco/mjx/_src/solver.py": 0.060, "omega/physics/env.py": 0.010,
+    assert files == pytest.approx({"mujoco/mjx/_src/solver.py": 0.060, "omega/physics/env.py": 0.012,
                                    "omega/agents/train.py": 0.025, ps.UNATTRIBUTED: 0.004})
     stages = {r["name"]: r["ms"] for r in s["by_stage"]}
-    assert stages["omega/physics/env.py:HopperEnv.step"] == pytest.approx(0.070)  # MJX charged to its caller
+    assert stages["omega/physics/env.py:HopperEnv.step"] == pytest.approx(0.072)  # MJX charged to its caller
     phases = {r["name"]: r["ms"] for r in s["by_phase"]}
     assert phases["MJX physics (mjx.step)"] == pytest.approx(0.060)
-    assert phases["environment code (torque map, observations, rewards, randomization, resets)"] == pytest.approx(0.010)
+    assert phases["environment code (torque map, observations, rewards, randomization, resets)"] == pytest.approx(0.012)
     assert phases["update: losses, gradients, optimizer"] == pytest.approx(0.025)
     assert phases[ps.XLA_INSERTED] == pytest.approx(0.004)
-    # intervals [0,40] [50,70] [100,130] (the copies inside the dot's): 90 us busy over a 130 us span
-    assert s["span_ms"] == pytest.approx(0.130) and s["busy_fraction"] == pytest.approx(90 / 130)
+    # intervals [0,40] [50,70] [80,82] [100,130] (copies 5 and 6 inside the dot's): 92 us busy over 130 us
+    assert s["span_ms"] == pytest.approx(0.130) and s["busy_fraction"] == pytest.approx(92 / 130)
 
 
 def test_trace_events_are_read_and_filtered_by_module(tmp_path):
