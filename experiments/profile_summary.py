@@ -218,17 +218,22 @@ def parse_hlo(hlo_text: str) -> HloIndex:
             result[name] = [stack(fid)]
     inherited = set()
 
+    looked: Dict[str, List[Stack]] = {}  # memo: a wide HLO graph is walked once, not once per path
+
     def producer_stacks(name: str, depth: int = 0) -> List[Stack]:
         """The stacks of the first operand (through operands of operands) that has any."""
         if name in result:
             return result[name]
         if depth >= INHERIT_DEPTH:
             return []
-        for o in operands.get(name, ()):
-            got = producer_stacks(o, depth + 1)
-            if got:
-                return got
-        return []
+        if name not in looked:
+            looked[name] = []
+            for o in operands.get(name, ()):
+                got = producer_stacks(o, depth + 1)
+                if got:
+                    looked[name] = got
+                    break
+        return looked[name]
 
     def enclosing_stacks(name: str) -> List[Stack]:
         """The stacks of the nearest instruction (a while loop, ...) that runs this one's computation."""
@@ -312,11 +317,15 @@ def summarize(events: Iterable[Dict], index: HloIndex) -> Dict:
     by_stage: Dict[str, List[float]] = defaultdict(lambda: [0.0, 0])
     by_file: Dict[str, List[float]] = defaultdict(lambda: [0.0, 0])
     total = inherited = 0.0
+    keys_of: Dict[str, Tuple[List[str], List[str], List[str]]] = {}  # per instruction, computed once
     for e in events:
-        stacks = index.stacks.get(e["op"]) or [[]]
-        part = e["dur"] / len(stacks)
-        for table, keys in ((by_phase, [phase_of(st) for st in stacks]), (by_stage, [stage_of(st) for st in stacks]),
-                            (by_file, [library_of(st) for st in stacks])):
+        if e["op"] not in keys_of:
+            stacks = index.stacks.get(e["op"]) or [[]]
+            keys_of[e["op"]] = ([phase_of(st) for st in stacks], [stage_of(st) for st in stacks],
+                                [library_of(st) for st in stacks])
+        phases, stages, files = keys_of[e["op"]]
+        part = e["dur"] / len(phases)
+        for table, keys in ((by_phase, phases), (by_stage, stages), (by_file, files)):
             for key in keys:
                 table[key][0] += part
             for key in set(keys):
@@ -385,7 +394,7 @@ def main(argv=None):
                 w.writerow([table, r["name"], f"{r['ms']:.3f}", f"{r['share']:.4f}", r["events"]])
     print(f"[profile_summary] {summary['events']} op events, {summary['op_ms']:.1f} ms op time over a "
           f"{summary['span_ms']:.1f} ms span (ops busy {summary['busy_fraction']:.0%} of it); "
-          f"{summary['inherited_share']:.0%} of the op time is of ops that XLA wrote, charged to their operands' source")
+          f"{summary['inherited_share']:.0%} of the op time is of ops that XLA wrote, charged to their operands' or enclosing loop's source")
     for table, title in (("by_phase", "phase"), ("by_stage", "innermost project frame"), ("by_file", "innermost source file")):
         print(f"\n{title:78s}      ms   share")
         for r in summary[table][:a.top]:
