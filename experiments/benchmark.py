@@ -193,8 +193,12 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     chunk = jax.jit(jax.vmap(trainer.train_chunk))
     t0 = time.perf_counter()
     if profile_dir and runs == 1:  # keep the compiled program's HLO: experiments.profile_summary maps ops to source
-        jax.config.update("jax_traceback_in_locations_limit", 1000)  # whole stacks (default: the innermost 10 frames)
-        chunk = chunk.lower(state).compile()
+        limit = jax.config.jax_traceback_in_locations_limit
+        jax.config.update("jax_traceback_in_locations_limit", 1000)  # whole stacks (default 100 frames)
+        try:
+            chunk = chunk.lower(state).compile()
+        finally:
+            jax.config.update("jax_traceback_in_locations_limit", limit)
         os.makedirs(profile_dir, exist_ok=True)
         with open(os.path.join(profile_dir, "hlo.txt"), "w") as fh:
             fh.write(chunk.as_text())
