@@ -34,7 +34,7 @@ from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from experiments.common import (  # noqa: E402
-    add_common_args, eval_env, init_sweep, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, write_json,
 )
 
@@ -81,17 +81,7 @@ def state_from_policies(state, file: Path, runs, preset_name: str):
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
     for --init-from (also the adapted learning rate where the file holds it; the optimiser and env
     states stay those of ``state``)."""
-    from omega.api import load_policy
-
-    got = []
-    for v, seed in runs:
-        try:
-            _, info = load_policy(str(file), run=(v, seed), preset=preset_name)
-        except FileNotFoundError as e:
-            raise SystemExit(f"{file}: {e}")
-        except (KeyError, ValueError, IndexError) as e:
-            raise SystemExit(f"{file} does not hold run ({v}, seed {seed}): {e}")
-        got.append(info)
+    got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
     lr = np.asarray(state.learning_rate).copy()
     for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
         if g.get("learning_rate") is not None:

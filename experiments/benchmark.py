@@ -97,19 +97,13 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
 
             return jax.lax.scan(body, data, None, length=steps * nsub)[0]
 
-        def envstep(s):
-            def body(c, _):
-                return jax.vmap(env.step)(c, actions), None
+        def stepping(step_fn):  # ``steps`` control steps of step_fn, vmapped over the batch
+            def run(s):
+                return jax.lax.scan(lambda c, _: (jax.vmap(step_fn)(c, actions), None), s, None, length=steps)[0]
 
-            return jax.lax.scan(body, s, None, length=steps)[0]
+            return jax.jit(run)
 
-        def envstep_no_reset(s):  # the same step without the auto-reset (a fresh reset computed every step)
-            def body(c, _):
-                return jax.vmap(env.step_no_reset)(c, actions), None
-
-            return jax.lax.scan(body, s, None, length=steps)[0]
-
-        raw_j, env_j = jax.jit(raw), jax.jit(envstep)
+        raw_j, env_j = jax.jit(raw), stepping(env.step)
         c_raw, t_raw = _timeit(raw_j, state.data, repeats=3)
         c_env, t_env = _timeit(env_j, state, repeats=3)
         raw_sps = n * steps / t_raw  # control steps (nsub substeps each) per second
@@ -118,7 +112,7 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
         rows.append({"layer": tag + "env.step", "batch": n, "compile_s": c_env, "steps_per_s": env_sps, "ratio": env_sps / raw_sps,
                      "peak_mem_mb": _peak_memory_mb()})
         if no_reset:
-            c_nr, t_nr = _timeit(jax.jit(envstep_no_reset), state, repeats=3)
+            c_nr, t_nr = _timeit(stepping(env.step_no_reset), state, repeats=3)  # without the auto-reset
             nr_sps = n * steps / t_nr
             rows.append({"layer": tag + "env.step_no_reset (no auto-reset)", "batch": n, "compile_s": c_nr, "steps_per_s": nr_sps,
                          "ratio": nr_sps / raw_sps, "peak_mem_mb": _peak_memory_mb()})

@@ -78,13 +78,16 @@ def preset_env_from(preset: dict) -> list:
 
 def load_policy_or_exit(path: str, run, preset: str, tag: str) -> dict:
     """``omega.api.load_policy(path, run, preset)``'s info dict; a missing file or run is a
-    one-line SystemExit prefixed with ``[tag]`` (the experiments' --policy boundary)."""
+    one-line SystemExit prefixed with ``[tag]`` (the experiments' boundary for --policy,
+    --init-from and --eval-only's policies file)."""
     from omega.api import load_policy
 
     try:
-        return load_policy(path, run=run, preset=preset)[1]
-    except (FileNotFoundError, KeyError, ValueError, IndexError) as e:
-        raise SystemExit(f"[{tag}] --policy {path}: {e}")
+        return load_policy(str(path), run=run, preset=preset)[1]
+    except FileNotFoundError as e:
+        raise SystemExit(f"[{tag}] {path}: {e}")
+    except (KeyError, ValueError, IndexError) as e:
+        raise SystemExit(f"[{tag}] {path} does not hold run {run}: {e}")
 
 
 def time_budget_s(args) -> float | None:

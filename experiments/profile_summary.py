@@ -72,7 +72,6 @@ def short_path(path: str) -> str:
 
 def _opcode(rhs: str) -> str:
     """The opcode of an HLO instruction's right-hand side ``SHAPE opcode(operands), attrs``."""
-    i = 0
     if rhs.startswith("("):  # a tuple shape: skip to its closing parenthesis
         depth = 0
         for i, ch in enumerate(rhs):
