@@ -105,10 +105,11 @@ case "$PHASE" in
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;
   profile)
     # a jax.profiler trace of one training chunk (1 run, PROFILE_ENVS envs; PROFILE_ONLY=env,train adds the env rows),
-    # summarised by source (experiments.profile_summary); the trace itself stays on the machine (~100 MB)
+    # summarised by source (experiments.profile_summary); the trace itself stays on the machine (~100 MB).
+    # PROFILE_ARGS: more benchmark arguments, e.g. "--train-cfg reset_mode=per_rollout" (a row of that form beside it)
     log "profile"
     timeout $(( $(left) - 40 )) python -m experiments.benchmark --only ${PROFILE_ONLY:-train} --env-batch ${PROFILE_ENVS:-4096} \
-      --train-envs ${PROFILE_ENVS:-4096} --sweep 1 --profile runs/profile --out runs/benchmark_profile.json 2>&1 | quiet | tee runs/profile.log
+      --train-envs ${PROFILE_ENVS:-4096} --sweep 1 ${PROFILE_ARGS:-} --profile runs/profile --out runs/benchmark_profile.json 2>&1 | quiet | tee runs/profile.log
     python -m experiments.profile_summary runs/profile --top 30 2>&1 | quiet | tee -a runs/profile.log
     pack results_profile runs/benchmark_profile.json runs/profile.log runs/profile/profile_summary.json runs/profile/profile_summary.csv ;;
   *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench | profile)"; exit 2 ;;

@@ -332,3 +332,30 @@ def test_assign_fields_on_train_config():
                      ("network.actor_hidden=(64,)", "needs 3"), ("num_steps", "NAME=VALUE")):
         with pytest.raises(ValueError, match=msg):
             assign_fields(base, [bad])
+
+
+def test_auto_reset_restarts_only_the_episode_that_ended(env, fns):
+    """auto_reset(step_no_reset(s, a), fresh): where the step ends the episode (here by the time
+    limit), the physics, observation, parameters and step count are fresh's and the transition's
+    reward, done and final observation stay; where it goes on, nothing of fresh is taken. step()
+    is the same with fresh = reset(the stepped state's rng)."""
+    reset, step_no_reset, step = fns
+    auto = jax.jit(env.auto_reset)
+    s = reset(jax.random.PRNGKey(11))
+    fresh = reset(jax.random.PRNGKey(12))
+    a = jnp.zeros(3)
+    ending = s.replace(step_count=jnp.int32(env.config.episode_steps - 1))
+    for start, ends in ((ending, True), (s, False)):
+        nxt = step_no_reset(start, a)
+        assert float(nxt.done) == float(ends)
+        out = auto(nxt, fresh)
+        ref = fresh if ends else nxt
+        np.testing.assert_array_equal(np.asarray(out.data.qpos), np.asarray(ref.data.qpos))
+        np.testing.assert_array_equal(np.asarray(out.obs["history"]), np.asarray(ref.obs["history"]))
+        np.testing.assert_array_equal(np.asarray(out.params.command), np.asarray(ref.params.command))
+        assert int(out.step_count) == int(ref.step_count)
+        assert float(out.reward) == float(nxt.reward) and float(out.done) == float(nxt.done)
+        np.testing.assert_array_equal(np.asarray(out.info["final_obs"]["state"]), np.asarray(nxt.info["final_obs"]["state"]))
+    nxt = step_no_reset(ending, a)
+    np.testing.assert_array_equal(np.asarray(step(ending, a).obs["state"]), np.asarray(reset(nxt.rng).obs["state"]))
+    assert not np.array_equal(np.asarray(reset(nxt.rng).obs["state"]), np.asarray(fresh.obs["state"]))

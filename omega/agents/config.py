@@ -124,6 +124,9 @@ class EstimatorConfig:
     actor_grad_to_encoder: bool = False
 
 
+RESET_MODES = ("per_step", "per_rollout")  # TrainConfig.reset_mode
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Training loop.
@@ -142,6 +145,14 @@ class TrainConfig:
         env loop, "per_step" inside the loop at every step (the first form). Same numbers to
         float rounding; the first takes two MLP passes off the sequential loop, which on the
         GPU did not make the rollout faster (H200: 706 k vs 729 k steps/s, docs/benchmarks.md).
+      reset_mode: how ended episodes restart inside the rollout. "per_step" (default): the
+        env's ``step``, which computes a fresh reset for every env at every step and keeps it
+        where the episode ended (16.8 % of a CPU training iteration's op time,
+        docs/benchmarks.md). "per_rollout": one vmapped ``reset`` per env at the start of each
+        rollout, kept for the envs whose episode ends during it (``step_no_reset`` +
+        ``auto_reset``; the env must have both): each new episode still starts from an
+        independent draw of the same distribution, except that an env whose episode ends twice
+        in one rollout (num_steps policy steps) restarts both times from the same draw.
       network, ppo, estimator: sub-configs.
     """
 
@@ -152,6 +163,7 @@ class TrainConfig:
     normalize_observations: bool = True
     obs_clip: float | None = 10.0
     value_pass: str = "after_rollout"
+    reset_mode: str = "per_step"
     network: NetworkConfig = NetworkConfig()
     ppo: PPOConfig = PPOConfig()
     estimator: EstimatorConfig = EstimatorConfig()
@@ -174,6 +186,8 @@ class TrainConfig:
                 f"num_minibatches = {self.ppo.num_minibatches}")
         if self.value_pass not in ("after_rollout", "per_step"):
             raise ValueError(f"value_pass must be 'after_rollout' or 'per_step', got {self.value_pass!r}")
+        if self.reset_mode not in RESET_MODES:
+            raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {self.reset_mode!r}")
         if self.ppo.lr_schedule not in ("fixed", "adaptive"):
             raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
         for name in ("num_envs", "num_steps", "iterations_per_chunk", "num_chunks"):

@@ -44,13 +44,30 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
     (num_steps, num_envs). step_stats holds per-step episode bookkeeping ('done',
     'truncation', 'episode_return', 'episode_length' at done steps, 'valid') and the env's
     metrics under 'env/<name>'.
+
+    With ``config.reset_mode == "per_rollout"`` the episodes that end during the rollout restart
+    from ``vmap(env.reset)`` of ``jax.random.split(k_reset, num_envs)``, computed once before the
+    loop, where ``k_reset, key = jax.random.split(key)`` (the env needs ``step_no_reset`` and
+    ``auto_reset``); with "per_step", ``env.step`` resets by itself.
     """
+    per_rollout = config.reset_mode == "per_rollout"
+    if per_rollout and not (hasattr(env, "step_no_reset") and hasattr(env, "auto_reset")):
+        raise ValueError(f"reset_mode='per_rollout' needs an env with step_no_reset and auto_reset; "
+                         f"{type(env).__name__} has not both (use reset_mode='per_step')")
     step_fn = jax.vmap(env.step)
     norm_on = config.normalize_observations
     clip = config.obs_clip
     per_step_values = config.value_pass == "per_step"
 
     def rollout(params, obs_stats: ObsStats, variant, env_state, tracker: EpisodeTracker, key):
+        if per_rollout:  # one reset per env for the whole rollout (TrainConfig.reset_mode)
+            k_reset, key = jax.random.split(key)
+            fresh = jax.vmap(env.reset)(jax.random.split(k_reset, env_state.done.shape[0]))
+            step_no_reset, auto_reset = jax.vmap(env.step_no_reset), jax.vmap(env.auto_reset)
+            env_step = lambda s, a: auto_reset(step_no_reset(s, a), fresh)  # noqa: E731
+        else:
+            env_step = step_fn
+
         def one_step(carry, step_key):
             env_state, tracker = carry
             obs = env_state.obs
@@ -61,7 +78,7 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             mean, log_std, enc = policy_forward(nets, params, n["history"], n["state"], variant)
             action = distributions.sample(step_key, mean, log_std)
             logp = distributions.log_prob(action, mean, log_std)
-            nxt = step_fn(env_state, action)
+            nxt = env_step(env_state, action)
             done = nxt.done
             final = nxt.info["final_obs"]
             # Observation reached by this transition, before any auto-reset.

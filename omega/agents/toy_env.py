@@ -18,6 +18,8 @@ such a step has NaN reward and NaN pre-reset observation, done = 1, info['nonfin
 Interface (single environment, vmap it): ``reset(key) -> ToyState``,
 ``step(state, action) -> ToyState``; step auto-resets when done and puts the pre-reset
 observation in ``info['final_obs']`` (at every step, so it equals the next obs where not done).
+``step`` = ``auto_reset(step_no_reset(state, action), reset(k))``, as in the MJX env (the
+trainer's TrainConfig.reset_mode="per_rollout" uses the two parts).
 """
 
 from __future__ import annotations
@@ -116,7 +118,13 @@ class ToyHopEnv:
             info={"truncation": zero, "nonfinite": zero, "final_obs": obs})
 
     def step(self, state: ToyState, action: jax.Array) -> ToyState:
-        rng, k_reset, k_nan = jax.random.split(state.rng, 3)
+        """One step with the auto-reset (the reset's key from the state's rng)."""
+        k_reset = jax.random.split(state.rng, 3)[1]
+        return self.auto_reset(self.step_no_reset(state, action), self.reset(k_reset))
+
+    def step_no_reset(self, state: ToyState, action: jax.Array) -> ToyState:
+        """One step; where it ends the episode, the state is the ended episode's last one."""
+        rng, _, k_nan = jax.random.split(state.rng, 3)
         a = jnp.clip(action, -1.0, 1.0)
         h = self.dt / self.substeps
 
@@ -157,9 +165,13 @@ class ToyHopEnv:
             done=done.astype(jnp.float32), metrics=metrics,
             info={"truncation": truncation.astype(jnp.float32),
                   "nonfinite": nonfinite.astype(jnp.float32), "final_obs": obs})
-        fresh = self.reset(k_reset)
-        # Auto-reset: physical state and observation from `fresh`; reward/done/metrics/info
-        # describe the transition that just happened.
+        return stepped
+
+    def auto_reset(self, stepped: ToyState, fresh: ToyState) -> ToyState:
+        """``stepped`` (a step_no_reset result) with the physical state and observation of
+        ``fresh`` (a reset result) where done; reward, done, metrics, info and rng stay those of
+        ``stepped`` (the transition that just happened)."""
+        done = stepped.done > 0
         out = jax.tree_util.tree_map(lambda f, s: jnp.where(done, f, s), fresh, stepped)
         return out.replace(reward=stepped.reward, done=stepped.done, metrics=stepped.metrics,
-                           info=stepped.info, rng=rng)
+                           info=stepped.info, rng=stepped.rng)

@@ -503,12 +503,13 @@ class HopperEnv:
             step_count=step_count, prev_target=target, history=history, rng=k_next,
         )
 
-    def step(self, state: EnvState, action: jnp.ndarray) -> EnvState:
-        """One control step with automatic reset: when the episode ends (failure or timeout), the
-        returned state holds the new episode's first observation; ``info['final_obs']`` keeps the
-        last observation of the ended episode (for bootstrapping on timeouts)."""
-        nxt = self.step_no_reset(state, action)
-        fresh = self.reset(nxt.rng)
+    def auto_reset(self, nxt: EnvState, fresh: EnvState) -> EnvState:
+        """``nxt`` (a :meth:`step_no_reset` result) with the episode restarted from ``fresh`` (a
+        :meth:`reset` result) where it ended: the MJX data, observations, episode parameters, step
+        count, previous target, history and the per-step ``info`` entries come from ``fresh``;
+        ``reward``, ``done``, ``metrics``, ``info['truncation' | 'failure' | 'nonfinite' |
+        'final_obs']`` stay those of the step that ended the episode. Where the episode goes on,
+        the result is ``nxt`` (the rng always advances by a fold-in)."""
         done = nxt.done > 0
         keep = dict(obs=fresh.obs, data=fresh.data, params=fresh.params, step_count=fresh.step_count,
                     prev_target=fresh.prev_target, history=fresh.history)
@@ -517,3 +518,13 @@ class HopperEnv:
         info.update({k: jnp.where(done, fresh.info[k], nxt.info[k]) for k in nxt.info if k not in
                      ("truncation", "failure", "nonfinite", "final_obs")})
         return nxt.replace(info=info, rng=jax.random.fold_in(nxt.rng, 1), **sel)
+
+    def step(self, state: EnvState, action: jnp.ndarray) -> EnvState:
+        """One control step with automatic reset: when the episode ends (failure or timeout), the
+        returned state holds the new episode's first observation (a fresh :meth:`reset` from the
+        env's rng, computed at every step and kept where the episode ended: see
+        :meth:`auto_reset`, and TrainConfig.reset_mode for the cheaper form that the trainer can
+        use instead); ``info['final_obs']`` keeps the last observation of the ended episode (for
+        bootstrapping on timeouts)."""
+        nxt = self.step_no_reset(state, action)
+        return self.auto_reset(nxt, self.reset(nxt.rng))
