@@ -13,7 +13,7 @@ import numpy as np
 
 from omega.agents.config import PPOConfig, TrainConfig
 from omega.agents.variants import VARIANTS, variant_array
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, assign_fields, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig
 
@@ -50,6 +50,9 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
                    help="change one EnvConfig setting of the training env (repeatable), e.g. rewards.weights.alive=1.0, "
                         "randomization.friction=(0.3,1.0), low_level=serial_pd (omega.physics.config.override)")
+    p.add_argument("--train", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one TrainConfig setting (repeatable), e.g. reset_mode=per_rollout, ppo.num_epochs=3 "
+                        "(omega.agents.config.TrainConfig; applied after the preset and --envs)")
     p.add_argument("--train-minutes", type=float, default=None,
                    help="wall-clock budget of this call's training [min], compile included: stops after the chunk "
                         "that would overrun it (checkpointed; the same --out resumes). Default: no budget")
@@ -60,6 +63,7 @@ def resolve(args) -> dict:
     for k, a in (("seeds", "seeds"), ("num_envs", "envs"), ("num_chunks", "chunks"), ("iterations_per_chunk", "iterations_per_chunk")):
         if getattr(args, a, None) is not None:
             cfg[k] = getattr(args, a)
+    cfg["train"] = tuple(getattr(args, "train", None) or ())
     return cfg
 
 
@@ -117,9 +121,17 @@ def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None,
 
 
 def train_config(preset: dict) -> TrainConfig:
-    return TrainConfig(num_envs=preset["num_envs"], num_steps=preset["num_steps"],
-                       iterations_per_chunk=preset["iterations_per_chunk"], num_chunks=preset["num_chunks"],
-                       ppo=PPOConfig())
+    """The preset's TrainConfig with its ``train`` assignments (the ``--train`` option) applied;
+    SystemExit naming a bad one."""
+    cfg = TrainConfig(num_envs=preset["num_envs"], num_steps=preset["num_steps"],
+                      iterations_per_chunk=preset["iterations_per_chunk"], num_chunks=preset["num_chunks"],
+                      ppo=PPOConfig())
+    try:
+        cfg = assign_fields(cfg, preset.get("train", ()), "--train")
+        cfg.validate()
+    except ValueError as e:
+        raise SystemExit(f"--train: {e}")
+    return cfg
 
 
 def run_list(variants, seeds: int):

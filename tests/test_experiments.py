@@ -144,3 +144,22 @@ def test_dr_sensitivity_items_and_offsets():
     off = offsets(v, alive, np.array([0.3, 0.0]), settle_steps=2)
     np.testing.assert_allclose(off["vx_offset"], [0.5 - 0.3, 0.0 - 0.3])
     np.testing.assert_allclose(off["vy_offset"], [0.0, 0.2])
+
+
+def test_train_option_sets_the_train_config_and_rejects_bad_settings():
+    """``--train NAME=VALUE`` reaches the TrainConfig that the ablation trains with (after the
+    preset and --envs); an unknown field or a value the config rejects is a clear exit."""
+    import argparse
+
+    import pytest
+
+    from experiments.common import add_common_args, resolve, train_config
+
+    p = argparse.ArgumentParser()
+    add_common_args(p, "runs/x")
+    cfg = train_config(resolve(p.parse_args(["--envs", "32", "--train", "reset_mode=per_rollout", "--train", "ppo.num_epochs=2"])))
+    assert (cfg.num_envs, cfg.reset_mode, cfg.ppo.num_epochs) == (32, "per_rollout", 2)
+    assert train_config(resolve(p.parse_args([]))).reset_mode == "per_step"
+    for bad, msg in (("reset_mode=never", "reset_mode must be one of"), ("ppo.num_epoks=2", "num_epoks")):
+        with pytest.raises(SystemExit, match=f"--train: .*{msg}"):
+            train_config(resolve(p.parse_args(["--train", bad])))
