@@ -29,6 +29,10 @@
 # `tail -c +5000001 F > runs/xfer/part2`, carry .whl + runs/xfer/part1 in one call and runs/xfer/part2 in
 # the next (ignored paths stay on a warm machine), then `cat runs/xfer/part1 runs/xfer/part2 > F` and
 # ABL_ARGS="--init-from F" (prepared 2026-12-16 for the paper preset's second half; no machine came).
+# Simpler, one call (2026-12-16, eighth session): keep docs/ (~20 MB of figures and policies, not needed
+# on the device) out of what travels for that call, `git rm -r -q --cached docs; echo /docs/ >> .git/info/exclude`,
+# carry .whl + F, then restore here with `sed -i '\#^/docs/$#d' .git/info/exclude; git reset -q -- docs`
+# (tried in 7 calls of that session with the 26 MB file: none was refused for size, but no machine came).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
