@@ -204,6 +204,17 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     jax.block_until_ready(state)
     dt = time.perf_counter() - t0
     if profile_dir and runs == 1:  # then a jax.profiler trace of one more chunk (TensorBoard / Perfetto), untimed
+        # The first trace of a process is not the one kept: on the 2-core CPU (2026-12-16) its op
+        # time was 2.4-3.6x the same program's in a later trace (2,085-2,437 vs 675-854 ms), most
+        # of the excess in programs of many small ops (MJX, the resets); a small throwaway program
+        # traced first did not remove it (docs/benchmarks.md). So the chunk is traced twice and
+        # the second trace kept.
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as scratch:
+            with jax.profiler.trace(scratch):
+                state, _ = chunk(state)
+                jax.block_until_ready(state)
         with jax.profiler.trace(profile_dir, create_perfetto_trace=True):
             state, _ = chunk(state)
             jax.block_until_ready(state)
@@ -224,7 +235,8 @@ def main(argv=None):
     p.add_argument("--train-cfg", action="append", default=[], metavar="SPEC",
                    help="extra single-run rollout/train rows with TrainConfig changed by SPEC, a comma list of NAME=VALUE "
                         "(repeatable), e.g. ppo.num_epochs=1 or network.matmul_precision=BF16_BF16_F32")
-    p.add_argument("--profile", default=None, help="write a jax.profiler trace of one single-run training chunk to this folder")
+    p.add_argument("--profile", default=None, help="write a jax.profiler trace of one single-run training chunk to this folder (and of each "
+                        "--train-cfg row's chunk to DIR_cfg1, DIR_cfg2, ...)")
     p.add_argument("--out", default="runs/benchmark.json", help="JSON output path")
     a = p.parse_args(argv)
     enable_compilation_cache()
@@ -278,8 +290,8 @@ def main(argv=None):
     if "train" in only:
         for runs in sorted({1, a.sweep}):
             add(ratio(bench_train(a.train_envs, runs, a.train_iterations, a.profile)))
-        for spec in a.train_cfg:
-            add(ratio(bench_train(a.train_envs, 1, a.train_iterations, None, spec)))
+        for i, spec in enumerate(a.train_cfg, 1):  # with --profile, each traced too, into DIR_cfg<i>
+            add(ratio(bench_train(a.train_envs, 1, a.train_iterations, f"{a.profile}_cfg{i}" if a.profile else None, spec)))
     if "closed_chain" in only:
         add(bench_env(batches, closed_chain=True))
     print(f"wrote {out}")

@@ -32,7 +32,7 @@
 # Simpler, one call (2026-12-16, eighth session): keep docs/ (~20 MB of figures and policies, not needed
 # on the device) out of what travels for that call, `git rm -r -q --cached docs; echo /docs/ >> .git/info/exclude`,
 # carry .whl + F, then restore here with `sed -i '\#^/docs/$#d' .git/info/exclude; git reset -q -- docs`
-# (tried in 7 calls of that session with the 26 MB file: none was refused for size, but no machine came).
+# (tried in 8 calls of that session with the 26 MB file: none was refused for size, but no machine came).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
@@ -114,8 +114,8 @@ case "$PHASE" in
     log "profile"
     timeout $(( $(left) - 40 )) python -m experiments.benchmark --only ${PROFILE_ONLY:-train} --env-batch ${PROFILE_ENVS:-4096} \
       --train-envs ${PROFILE_ENVS:-4096} --sweep 1 ${PROFILE_ARGS:-} --profile runs/profile --out runs/benchmark_profile.json 2>&1 | quiet | tee runs/profile.log
-    python -m experiments.profile_summary runs/profile --top 30 2>&1 | quiet | tee -a runs/profile.log
-    pack results_profile runs/benchmark_profile.json runs/profile.log runs/profile/profile_summary.json runs/profile/profile_summary.csv ;;
+    for d in runs/profile runs/profile_cfg*; do [ -f "$d/hlo.txt" ] && python -m experiments.profile_summary "$d" --top 30 2>&1 | quiet | tee -a runs/profile.log; done
+    pack results_profile runs/benchmark_profile.json runs/profile.log runs/profile*/profile_summary.json runs/profile*/profile_summary.csv ;;
   *) echo "unknown phase $PHASE (ablation | jt | ps | combo | bench | profile)"; exit 2 ;;
 esac
 log "done"

@@ -147,8 +147,8 @@ class TrainConfig:
         GPU did not make the rollout faster (H200: 706 k vs 729 k steps/s, docs/benchmarks.md).
       reset_mode: how ended episodes restart inside the rollout. "per_step" (default): the
         env's ``step``, which computes a fresh reset for every env at every step and keeps it
-        where the episode ended (16.8 % of a CPU training iteration's op time,
-        docs/benchmarks.md). "per_rollout": one vmapped ``reset`` per env at the start of each
+        where the episode ended (4 % of a CPU training iteration's op time at 128
+        envs, docs/benchmarks.md). "per_rollout": one vmapped ``reset`` per env at the start of each
         rollout, kept for the envs whose episode ends during it (``step_no_reset`` +
         ``auto_reset``; the env must have both): each new episode still starts from an
         independent draw of the same distribution, except that an env whose episode ends twice
