@@ -123,15 +123,10 @@ def train_cfg(num_envs: int, iterations: int, spec: str = ""):
     """The benchmark's TrainConfig, with ``spec`` (comma list of NAME=VALUE on TrainConfig, e.g.
     ``ppo.num_epochs=1,network.matmul_precision=BF16_BF16_F32``) applied."""
     from omega.agents.config import TrainConfig
-    from omega.physics.config import assign_fields
+    from experiments.common import with_train_settings
 
-    cfg = TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations)
-    try:
-        cfg = assign_fields(cfg, [x for x in spec.split(",") if x.strip()], "--train-cfg")
-        cfg.validate()
-    except ValueError as e:
-        raise SystemExit(f"--train-cfg: {e}")
-    return cfg
+    return with_train_settings(TrainConfig(num_envs=num_envs, iterations_per_chunk=iterations),
+                               [x for x in spec.split(",") if x.strip()], "--train-cfg")
 
 
 def _label(layer: str, spec: str) -> str:

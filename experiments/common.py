@@ -126,11 +126,17 @@ def train_config(preset: dict) -> TrainConfig:
     cfg = TrainConfig(num_envs=preset["num_envs"], num_steps=preset["num_steps"],
                       iterations_per_chunk=preset["iterations_per_chunk"], num_chunks=preset["num_chunks"],
                       ppo=PPOConfig())
+    return with_train_settings(cfg, preset.get("train", ()), "--train")
+
+
+def with_train_settings(cfg: TrainConfig, assignments, option: str) -> TrainConfig:
+    """``cfg`` with ``"dotted.name=value"`` assignments applied and validated; a bad one is a
+    SystemExit prefixed with ``option`` (the experiments' boundary for TrainConfig settings)."""
     try:
-        cfg = assign_fields(cfg, preset.get("train", ()), "--train")
+        cfg = assign_fields(cfg, assignments, option)
         cfg.validate()
     except ValueError as e:
-        raise SystemExit(f"--train: {e}")
+        raise SystemExit(f"{option}: {e}")
     return cfg
 
 

@@ -54,7 +54,6 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
     if per_rollout and not (hasattr(env, "step_no_reset") and hasattr(env, "auto_reset")):
         raise ValueError(f"reset_mode='per_rollout' needs an env with step_no_reset and auto_reset; "
                          f"{type(env).__name__} has not both (use reset_mode='per_step')")
-    step_fn = jax.vmap(env.step)
     norm_on = config.normalize_observations
     clip = config.obs_clip
     per_step_values = config.value_pass == "per_step"
@@ -65,8 +64,8 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
             fresh = jax.vmap(env.reset)(jax.random.split(k_reset, env_state.done.shape[0]))
             step_no_reset, auto_reset = jax.vmap(env.step_no_reset), jax.vmap(env.auto_reset)
             env_step = lambda s, a: auto_reset(step_no_reset(s, a), fresh)  # noqa: E731
-        else:
-            env_step = step_fn
+        else:  # env.step resets by itself, at every step
+            env_step = jax.vmap(env.step)
 
         def one_step(carry, step_key):
             env_state, tracker = carry
