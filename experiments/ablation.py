@@ -92,6 +92,25 @@ def state_from_policies(state, file: Path, runs, preset_name: str):
                          learning_rate=jnp.asarray(lr, state.learning_rate.dtype))
 
 
+def chunks_trained(iterations, iterations_per_chunk: int, num_chunks: int) -> int:
+    """The chunks of the run that a policy saved at ``iterations`` (one per run) has already
+    trained, for --init-from: training continues from that chunk (the preset's stages stay on
+    their chunks: a continuation from iteration 400 of the paper preset trains chunks 9..16, its
+    tracking stage from chunk 13 on), not from chunk 0. Raises SystemExit where the runs differ,
+    where the count is not a whole number of chunks, or where it passes the budget."""
+    its = sorted({int(i) for i in np.ravel(np.asarray(iterations))})
+    if len(its) != 1:
+        raise SystemExit(f"--init-from: the runs were saved at different iterations {its}; continue them separately")
+    it = its[0]
+    if it % iterations_per_chunk:
+        raise SystemExit(f"--init-from: iteration {it} is not a whole number of chunks of {iterations_per_chunk} "
+                         "iterations (set --iterations-per-chunk to a divisor)")
+    if it // iterations_per_chunk > num_chunks:
+        raise SystemExit(f"--init-from: iteration {it} is past the budget of {num_chunks} chunks x "
+                         f"{iterations_per_chunk} iterations (raise --chunks)")
+    return it // iterations_per_chunk
+
+
 def in_distribution(speed, period, env_cfg):
     return env_cfg.cmd_vx_range[0] <= speed <= env_cfg.cmd_vx_range[1] and env_cfg.period_range[0] <= period <= env_cfg.period_range[1]
 
@@ -207,13 +226,15 @@ def main(argv=None):
         final_env += assignments
         stages.append((start, make_sweep_chunk(make_trainer(tcfg, training_env(preset, overrides=final_env)), a.sweep)[0]))
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
+    start_chunk = 0
     if a.init_from and not a.eval_only:
         state = state_from_policies(state, Path(a.init_from), runs, a.preset)
-        print(f"[ablation] runs start from {a.init_from} (iteration {int(np.max(np.asarray(state.iteration)))}; "
-              "fresh optimisers and environments) unless --out holds a checkpoint", flush=True)
+        start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
+        print(f"[ablation] runs start from {a.init_from} (iteration {int(np.max(np.asarray(state.iteration)))}, "
+              f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments) unless --out holds a checkpoint", flush=True)
     if not a.eval_only:
         state, _ = run_stages(stages, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
-                              time_budget_s=time_budget_s(a))
+                              time_budget_s=time_budget_s(a), start_chunk=start_chunk)
     else:
         from omega.agents import checkpoint as ckpt
 

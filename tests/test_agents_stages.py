@@ -70,3 +70,28 @@ def test_stage_starts_are_validated(stages, tmp_path):
         run_stages([(1, fns[0][1])], init, 4, str(tmp_path))
     with pytest.raises(ValueError, match="stage starts"):
         run_stages([(0, fns[0][1]), (0, fns[1][1])], init, 4, str(tmp_path))
+
+
+def test_a_continued_run_trains_only_the_chunks_left_in_their_stages(stages, tmp_path):
+    """start_chunk (a run continued from a policy saved after some chunks, --init-from): the
+    chunks before it are not trained again, the stage boundaries stay on their chunks, and a
+    checkpoint in the folder wins over start_chunk on a resume."""
+    init, fns = stages
+    ipc = CONFIG.iterations_per_chunk
+    # continued after 1 of 4 chunks: chunk 1 with stage 1's function, chunks 2, 3 with stage 2's
+    state, _ = run_stages(fns, init.replace(iteration=init.iteration + ipc), 4, str(tmp_path / "a"),
+                          start_chunk=1, tensorboard=False, print_fn=lambda s: None)
+    counts = nonfinite_by_chunk(tmp_path / "a")
+    assert sorted(counts) == [1, 2, 3] and counts[1] == 0 and counts[2] > 0 and counts[3] > 0
+    assert int(state.iteration) == 4 * ipc
+    # called again: the checkpoint of chunk 4 wins, nothing is trained
+    again, _ = run_stages(fns, init, 4, str(tmp_path / "a"), start_chunk=1, tensorboard=False, print_fn=lambda s: None)
+    assert nonfinite_by_chunk(tmp_path / "a") == counts and int(again.iteration) == 4 * ipc
+    # continued after 3 chunks: stage 1 is skipped, stage 2 trains the last chunk
+    state, _ = run_stages(fns, init.replace(iteration=init.iteration + 3 * ipc), 4, str(tmp_path / "b"),
+                          start_chunk=3, tensorboard=False, print_fn=lambda s: None)
+    counts = nonfinite_by_chunk(tmp_path / "b")
+    assert sorted(counts) == [3] and counts[3] > 0
+    assert int(state.iteration) == 4 * ipc
+    with pytest.raises(ValueError, match="start_chunk"):
+        run_stages(fns, init, 4, str(tmp_path / "c"), start_chunk=5)

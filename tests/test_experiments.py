@@ -163,3 +163,20 @@ def test_train_option_sets_the_train_config_and_rejects_bad_settings():
     for bad, msg in (("reset_mode=never", "reset_mode must be one of"), ("ppo.num_epoks=2", "num_epoks")):
         with pytest.raises(SystemExit, match=f"--train: .*{msg}"):
             train_config(resolve(p.parse_args(["--train", bad])))
+
+
+def test_init_from_continues_at_the_chunk_the_policy_reached():
+    """--init-from a policy saved at iteration 400 of the paper preset (16 chunks of 50) trains
+    chunks 9..16, not 16 more chunks; a count that is not whole chunks, runs saved at different
+    iterations and a count past the budget are refused."""
+    from experiments.ablation import chunks_trained
+
+    assert chunks_trained(np.array([400, 400, 400]), 50, 16) == 8
+    assert chunks_trained(np.array([0]), 50, 16) == 0
+    assert chunks_trained(np.array([800]), 50, 16) == 16
+    with pytest.raises(SystemExit, match="whole number of chunks"):
+        chunks_trained(np.array([420]), 50, 16)
+    with pytest.raises(SystemExit, match="different iterations"):
+        chunks_trained(np.array([400, 450]), 50, 16)
+    with pytest.raises(SystemExit, match="past the budget"):
+        chunks_trained(np.array([900]), 50, 16)

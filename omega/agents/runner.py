@@ -128,7 +128,7 @@ def _truncate_metrics(path: str, keep_below_chunk: int) -> None:
 def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], init_state: Any,
                  num_chunks: int, out_dir: str, *, max_to_keep: Optional[int] = 3,
                  tensorboard: bool = True, print_fn: Callable[[str], None] = print,
-                 time_budget_s: Optional[float] = None) -> Tuple[Any, Dict]:
+                 time_budget_s: Optional[float] = None, start_chunk: int = 0) -> Tuple[Any, Dict]:
     """Train ``num_chunks`` chunks with checkpointing and resumption.
 
     Args:
@@ -143,6 +143,9 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
       time_budget_s: wall-clock budget of this call [s], compile included. After each chunk the
         loop stops early (checkpoint saved, a line printed) if one more chunk as long as the
         fastest so far would overrun it; a later call with the same ``out_dir`` resumes. None: no budget.
+      start_chunk: chunks of the run that ``init_state`` has already trained (a run continued from a
+        saved policy at iteration ``start_chunk`` × iterations per chunk): with no checkpoint in
+        ``out_dir``, training starts at this chunk, not at 0. A checkpoint, where there is one, wins.
 
     Returns:
       (final state, host metrics of the last chunk run; {} if nothing was left to run).
@@ -152,10 +155,12 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
         the last good checkpoint stays the latest.
       ValueError: the latest checkpoint is corrupt / doesn't match ``init_state``.
     """
+    if not 0 <= start_chunk <= num_chunks:
+        raise ValueError(f"start_chunk must be in [0, num_chunks={num_chunks}], got {start_chunk}")
     os.makedirs(out_dir, exist_ok=True)
     manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), max_to_keep)
     metrics_path = os.path.join(out_dir, METRICS_FILE)
-    state, start = init_state, 0
+    state, start = init_state, start_chunk
     restored = ckpt.restore_latest(manager, init_state)
     if restored is not None:
         start, state, meta = restored
@@ -223,22 +228,27 @@ def run_training(train_chunk_fn: Callable[[Any], Tuple[Any, Dict[str, Any]]], in
 
 def run_stages(stages: Sequence[Tuple[int, Callable[[Any], Tuple[Any, Dict[str, Any]]]]], init_state: Any,
                num_chunks: int, out_dir: str, *, time_budget_s: Optional[float] = None,
-               print_fn: Callable[[str], None] = print, **kwargs) -> Tuple[Any, Dict]:
+               print_fn: Callable[[str], None] = print, start_chunk: int = 0, **kwargs) -> Tuple[Any, Dict]:
     """:func:`run_training` in stages: ``stages`` is ``[(first_chunk, train_chunk_fn), ...]``
     with first_chunk 0 for the first stage and increasing; stage i trains chunks
     ``first_chunk_i .. first_chunk_{i+1} - 1`` with its own chunk function (e.g. another reward),
     all into one ``out_dir`` (one checkpoint series, one metrics file). Resuming picks the stage
     of the latest checkpoint. The time budget covers all stages; when it stops a stage early, the
-    later stages are not started. Other keyword arguments go to :func:`run_training`."""
+    later stages are not started. ``start_chunk`` (a run continued from a saved policy, see
+    :func:`run_training`) counts as chunks done where ``out_dir`` has no checkpoint: the stages
+    before it are skipped, and the stage it falls in trains from it. Other keyword arguments go
+    to :func:`run_training`."""
+    if not 0 <= start_chunk <= num_chunks:
+        raise ValueError(f"start_chunk must be in [0, num_chunks={num_chunks}], got {start_chunk}")
     starts = [s for s, _ in stages]
     if not starts or starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])):
         raise ValueError(f"stage starts must begin at 0 and increase, got {starts}")
 
     def chunks_done() -> int:
         manager = ckpt.make_manager(os.path.join(out_dir, ckpt.CHECKPOINT_SUBDIR), writable=False)
-        step = manager.latest_step() or 0
+        step = manager.latest_step()
         manager.close()
-        return step
+        return start_chunk if step is None else step
 
     bounds = [(s, min(starts[i + 1] if i + 1 < len(stages) else num_chunks, num_chunks), fn)
               for i, (s, fn) in enumerate(stages)]
@@ -252,8 +262,9 @@ def run_stages(stages: Sequence[Tuple[int, Callable[[Any], Tuple[Any, Dict[str, 
         if i > 0 and left is not None and left <= 0:  # like run_training, a call trains at least one chunk
             break
         if len(bounds) > 1:
-            print_fn(f"stage {i + 1}/{len(bounds)}: chunks {start + 1}..{end}")
-        state, m = run_training(fn, state, end, out_dir, time_budget_s=left, print_fn=print_fn, **kwargs)
+            print_fn(f"stage {i + 1}/{len(bounds)}: chunks {max(start, done) + 1}..{end}")
+        state, m = run_training(fn, state, end, out_dir, time_budget_s=left, print_fn=print_fn,
+                                start_chunk=min(start_chunk, end), **kwargs)
         last = m or last
         done = chunks_done()
         if done < end:  # stopped by the budget inside this stage
