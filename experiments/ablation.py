@@ -300,7 +300,7 @@ def main(argv=None):
     write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
                                    "calls": len(calls), "preset": preset, "env_overrides": a.env, "env_from": a.env_from,
-                                   "iterations_trained": iterations, "env_steps_per_run": env_steps,
+                                   "iterations_trained": iterations, "env_steps_per_run": env_steps, "init_from": a.init_from,
                                    "device": jax.devices()[0].device_kind})
     figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)
     lines = [f"# Ablation ({a.preset} preset)", "",
@@ -308,6 +308,8 @@ def main(argv=None):
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
              f"device {jax.devices()[0].device_kind}; wall time {t_study / 60:.1f} min over {len(calls)} call(s) of this command "
              f"(this call {t_total / 60:.1f} min, its training {t_train / 60:.1f} min; compile included)."
+             + (f" Continued (--init-from) from {a.init_from}: the env-step count and the wall time are this "
+                "batch's and this folder's; the saved policy's own training is not in them." if a.init_from else "")
              + (f" Training env: --env {a.env}" if a.env else "")
              + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from), "",
              "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "

@@ -33,6 +33,7 @@
 # on the device) out of what travels for that call, `git rm -r -q --cached docs; echo /docs/ >> .git/info/exclude`,
 # carry .whl + F, then restore here with `sed -i '\#^/docs/$#d' .git/info/exclude; git reset -q -- docs`
 # (tried in 8 calls of that session with the 26 MB file: none was refused for size, but no machine came).
+# Since commit c2734c8 (ninth session) the continuation trains the preset's chunks 9..16 (before, from chunk 1).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
