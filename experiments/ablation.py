@@ -230,7 +230,7 @@ def main(argv=None):
     if a.init_from and not a.eval_only:
         state = state_from_policies(state, Path(a.init_from), runs, a.preset)
         start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
-        print(f"[ablation] runs start from {a.init_from} (iteration {int(np.max(np.asarray(state.iteration)))}, "
+        print(f"[ablation] runs start from {a.init_from} (iteration {start_chunk * tcfg.iterations_per_chunk}, "
               f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments) unless --out holds a checkpoint", flush=True)
     if not a.eval_only:
         state, _ = run_stages(stages, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
