@@ -13,7 +13,7 @@ import pytest
 
 from omega.kin import fk, jacobian, serial_fk, serial_jacobian
 from omega.physics import robot as rb
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig, build_heightfield
 from omega.physics.template_model import build_template_model
@@ -21,7 +21,11 @@ from omega.physics.template_model import build_template_model
 
 @pytest.fixture(scope="module")
 def env():
-    return HopperEnv(EnvConfig(push=PushConfig(random_interval_s=0.0, scheduled_time_s=0.1, scheduled_velocity_m_s=(0.4, 0.0, 0.0))))
+    cfg = EnvConfig(push=PushConfig(random_interval_s=0.0, scheduled_time_s=0.1, scheduled_velocity_m_s=(0.4, 0.0, 0.0)))
+    return HopperEnv(override(cfg, [f"rewards.weights.tracking_mean_lin_vel={MEAN_TRACKING_WEIGHT}"]))
+
+
+MEAN_TRACKING_WEIGHT = 1.5  # on in this module's env (0 by default) to check its reward term
 
 
 @pytest.fixture(scope="module")
@@ -359,3 +363,27 @@ def test_auto_reset_restarts_only_the_episode_that_ended(env, fns):
     nxt = step_no_reset(ending, a)
     np.testing.assert_array_equal(np.asarray(step(ending, a).obs["state"]), np.asarray(reset(nxt.rng).obs["state"]))
     assert not np.array_equal(np.asarray(reset(nxt.rng).obs["state"]), np.asarray(fresh.obs["state"]))
+
+
+def test_running_mean_velocity_and_its_reward(env, fns):
+    """info["vel_mean"] is the exponential mean of the yaw-frame v_xy with time constant T,
+    recomputed here in numpy from the per-step velocities (through the push at 0.1 s, so it
+    changes); the tracking_mean_lin_vel reward is w·exp(−|v̄ − v_cmd|²/σ̄²)·Δt of it; an episode
+    restart zeroes the mean."""
+    reset, step_no_reset, step = fns
+    cfg = env.config
+    s = reset(jax.random.PRNGKey(21))
+    s = s.replace(params=s.params.replace(command=jnp.array([0.2, -0.1])))
+    alpha = cfg.control_dt / float(s.params.period)
+    ref = np.zeros(2)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        s = step_no_reset(s, jnp.asarray(rng.uniform(-0.5, 0.5, 3), jnp.float32))
+        ref = ref + alpha * (np.asarray(s.info["base_lin_vel"][:2], np.float64) - ref)
+        np.testing.assert_allclose(np.asarray(s.info["vel_mean"]), ref, atol=1e-5)
+        err2 = np.sum((ref - np.array([0.2, -0.1])) ** 2)
+        expect = MEAN_TRACKING_WEIGHT * math.exp(-err2 / cfg.rewards.mean_tracking_sigma ** 2) * cfg.control_dt
+        np.testing.assert_allclose(float(s.metrics["tracking_mean_lin_vel"]), expect, rtol=1e-4)
+    assert np.linalg.norm(ref) > 0.05  # the push moved it
+    ended = step(s.replace(step_count=jnp.int32(cfg.episode_steps - 1)), jnp.zeros(3))
+    np.testing.assert_array_equal(np.asarray(ended.info["vel_mean"]), np.zeros(2))

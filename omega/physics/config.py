@@ -15,7 +15,7 @@ from omega.physics.terrain import TerrainConfig
 REWARD_TERMS = (
     "tracking_lin_vel", "tracking_yaw_rate", "stance_contact", "swing_no_contact", "swing_clearance",
     "orientation", "base_height", "ang_vel_xy", "lin_vel_z", "torque", "action_rate",
-    "joint_limit", "termination", "alive", "off_schedule_contact",
+    "joint_limit", "termination", "alive", "off_schedule_contact", "tracking_mean_lin_vel",
 )
 # Terms counted per event (once per step they happen), not as rates scaled by the control step.
 EVENT_TERMS = ("termination", "off_schedule_contact")
@@ -54,9 +54,17 @@ class RewardConfig:
         # policy hopped at 0.142 s whatever T; with −0.5 (H100, 2026-12-16, 6 runs, 1,350 it.)
         # its hop period matched T in every cell of the grid, 0.32–0.48 s (docs/results.md).
         ("off_schedule_contact", -0.5),
+        # exp(−|v̄_xy − v_cmd|² / σ̄²), v̄ the running mean of v_xy over about one commanded period
+        # (EnvConfig docs: info["vel_mean"]). Not in the paper; off (0) by default. Added to ask
+        # whether the steady drift at a fixed command is a reward problem: the per-step term above
+        # mixes it with the oscillation within a hop (docs/results.md, "A reward on the mean velocity").
+        ("tracking_mean_lin_vel", 0.0),
     )
     tracking_sigma: float = 0.25  # [m/s] chosen
     yaw_rate_sigma: float = 0.5  # [rad/s] chosen
+    # [m/s] chosen for tracking_mean_lin_vel: the mean has no within-hop oscillation, so a kernel
+    # narrower than tracking_sigma; still > 0 gradient at the 0.1–0.2 m/s drifts measured.
+    mean_tracking_sigma: float = 0.15
     clearance_target_m: float = 0.04  # chosen: the acceptance asks ≥ 2 cm at apex
     base_height_target_m: float = 0.40  # chosen: hip plane above ground during stance
     soft_limit_margin_rad: float = math.radians(5.0)  # chosen: penalty starts 5° inside the range
@@ -191,6 +199,9 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     unknown = [n for n, _ in cfg.rewards.weights if n not in REWARD_TERMS]
     if unknown:
         raise ValueError(f"unknown reward term(s) {unknown}; known: {REWARD_TERMS}")
+    for name in ("tracking_sigma", "yaw_rate_sigma", "mean_tracking_sigma"):
+        if not getattr(cfg.rewards, name) > 0:
+            raise ValueError(f"rewards.{name} must be positive, got {getattr(cfg.rewards, name)}")
     if cfg.low_level not in LOW_LEVELS:
         raise ValueError(f"low_level must be one of {LOW_LEVELS}, got {cfg.low_level!r}")
     if len(cfg.serial_action_scale) != 3:

@@ -10,6 +10,10 @@ Frames: world z up. "Yaw frame" = the world frame rotated by the base yaw (veloc
 Observation o_t (17): motor angles q^P (3) [rad], base roll/pitch/yaw (3) [rad], base angular
 velocity in the body frame (3) [rad/s], cos φ, sin φ, command v_x, v_y in the yaw frame [m/s],
 gait period T [s], previous motor targets a_{t−1} (3) [rad].
+
+``info["vel_mean"]`` (2) [m/s, yaw frame]: a running mean of the base's horizontal velocity,
+v̄ ← v̄ + (Δt/T)(v_xy − v̄) each control step (time constant = the commanded period T, zero at
+reset); the reward term ``tracking_mean_lin_vel`` scores it against the command.
 """
 
 from __future__ import annotations
@@ -279,7 +283,8 @@ class HopperEnv:
         zero = jnp.float32(0.0)
         metrics = {n: zero for n, _ in cfg.rewards.weights}
         metrics.update({k: zero for k in ("speed_error", "contact", "clearance", "leg_invalid", "pushed")})
-        info = {"truncation": zero, "failure": zero, "nonfinite": zero, "final_obs": obs, **extras}
+        info = {"truncation": zero, "failure": zero, "nonfinite": zero, "final_obs": obs,
+                "vel_mean": jnp.zeros(2), **extras}
         return EnvState(
             data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info, params=params,
             step_count=jnp.int32(0), prev_target=prev_target, history=history, rng=k_next,
@@ -452,6 +457,10 @@ class HopperEnv:
         stance = (ex["phase"] < 0).astype(jnp.float32)
         swing = 1.0 - stance
         speed_err2 = jnp.sum((ex["base_lin_vel"][:2] - state.params.command) ** 2)
+        # running mean of v_xy (yaw frame) [m/s]: exponential, time constant = the commanded period
+        vel_mean = state.info["vel_mean"] + (cfg.control_dt / state.params.period) * (
+            ex["base_lin_vel"][:2] - state.info["vel_mean"])
+        mean_err2 = jnp.sum((vel_mean - state.params.command) ** 2)
         rpy = ex["base_rpy"]
         qp = ex["q_parallel"]
         margin = rw.soft_limit_margin_rad
@@ -461,6 +470,7 @@ class HopperEnv:
         terms = {
             "tracking_lin_vel": jnp.exp(-speed_err2 / rw.tracking_sigma**2),
             "tracking_yaw_rate": jnp.exp(-(ex["base_ang_vel"][2] ** 2) / rw.yaw_rate_sigma**2),
+            "tracking_mean_lin_vel": jnp.exp(-mean_err2 / rw.mean_tracking_sigma**2),
             "stance_contact": stance * ex["contact"],
             "swing_no_contact": swing * (1.0 - ex["contact"]),
             "swing_clearance": swing * jnp.clip(ex["foot_clearance"], 0.0, rw.clearance_target_m) / rw.clearance_target_m,
@@ -497,7 +507,7 @@ class HopperEnv:
         metrics = {k: jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in metrics.items()}
         ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
         info = {"truncation": truncation, "failure": failure_f, "nonfinite": 1.0 - finite.astype(jnp.float32),
-                "final_obs": obs, **ex}
+                "final_obs": obs, "vel_mean": jnp.where(finite, vel_mean, 0.0), **ex}
         return state.replace(
             data=data, obs=obs, reward=reward.astype(jnp.float32), done=done, metrics=metrics, info=info,
             step_count=step_count, prev_target=target, history=history, rng=k_next,
