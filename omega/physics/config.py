@@ -57,7 +57,9 @@ class RewardConfig:
         # exp(−|v̄_xy − v_cmd|² / σ̄²), v̄ the running mean of v_xy over about one commanded period
         # (EnvConfig docs: info["vel_mean"]). Not in the paper; off (0) by default. Added to ask
         # whether the steady drift at a fixed command is a reward problem: the per-step term above
-        # mixes it with the oscillation within a hop (docs/results.md, "A reward on the mean velocity").
+        # mixes it with the oscillation within a hop. Weight 6.0 for 200 it. after the preset's 800
+        # (CPU, seed 0): speed error 0.131 → 0.110 m/s, hop 0.294 → 0.244 s (docs/results.md,
+        # "Three ways past the 0.13 m/s plateau").
         ("tracking_mean_lin_vel", 0.0),
     )
     tracking_sigma: float = 0.25  # [m/s] chosen
