@@ -376,7 +376,8 @@ def slip_step(env, env_state, ctrl_state: SlipState, ctrl_cfg: SlipConfig = Slip
     obs = env._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
     ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
     info = {"truncation": (timeout & ~failure).astype(jnp.float32), "failure": failure.astype(jnp.float32),
-            "nonfinite": 1.0 - finite.astype(jnp.float32), "final_obs": obs, **ex}
+            "nonfinite": 1.0 - finite.astype(jnp.float32), "final_obs": obs,
+            "vel_mean": env.running_mean_velocity(env_state.info["vel_mean"], ex["base_lin_vel"][:2], params.period), **ex}
     env_state = env_state.replace(
         data=data, obs=obs, reward=jnp.float32(0.0), done=(failure | timeout).astype(jnp.float32), info=info,
         step_count=step_count, history=history, rng=k_next,

@@ -442,6 +442,12 @@ class HopperEnv:
             qvel = data.qvel.at[self.index.base_qvel[:3]].add(dv)
         return data.replace(qvel=qvel), dv
 
+    def running_mean_velocity(self, vel_mean, v_xy, period):
+        """``info["vel_mean"]`` after one control step: the exponential mean (time constant = the
+        commanded period ``period`` [s]) of the base's horizontal velocity ``v_xy`` (2,) [m/s, yaw
+        frame], from the previous mean ``vel_mean``."""
+        return vel_mean + (self.config.control_dt / period) * (v_xy - vel_mean)
+
     def step_no_reset(self, state: EnvState, action: jnp.ndarray) -> EnvState:
         """One 50 Hz control step without the automatic reset (brax wrappers do their own)."""
         cfg, rw = self.config, self.config.rewards
@@ -457,9 +463,7 @@ class HopperEnv:
         stance = (ex["phase"] < 0).astype(jnp.float32)
         swing = 1.0 - stance
         speed_err2 = jnp.sum((ex["base_lin_vel"][:2] - state.params.command) ** 2)
-        # running mean of v_xy (yaw frame) [m/s]: exponential, time constant = the commanded period
-        vel_mean = state.info["vel_mean"] + (cfg.control_dt / state.params.period) * (
-            ex["base_lin_vel"][:2] - state.info["vel_mean"])
+        vel_mean = self.running_mean_velocity(state.info["vel_mean"], ex["base_lin_vel"][:2], state.params.period)
         mean_err2 = jnp.sum((vel_mean - state.params.command) ** 2)
         rpy = ex["base_rpy"]
         qp = ex["q_parallel"]
