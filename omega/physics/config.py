@@ -55,10 +55,10 @@ class RewardConfig:
         # its hop period matched T in every cell of the grid, 0.32–0.48 s (docs/results.md).
         ("off_schedule_contact", -0.5),
         # exp(−|v̄_xy − v_cmd|² / σ̄²), v̄ the running mean of v_xy over about one commanded period
-        # (EnvConfig docs: info["vel_mean"]). Not in the paper; off (0) by default. Added to ask
+        # (omega/physics/env.py: info["vel_mean"]). Not in the paper; off (0) by default. Added to ask
         # whether the steady drift at a fixed command is a reward problem: the per-step term above
         # mixes it with the oscillation within a hop. Weight 6.0 for 200 it. after the preset's 800
-        # (CPU, seed 0): speed error 0.131 → 0.110 m/s, hop 0.294 → 0.244 s (docs/results.md,
+        # (CPU, seed 0): speed error 0.131 → 0.110 m/s (0.098 after 400 it.), hop 0.294 → 0.244 s (docs/results.md,
         # "Three ways past the 0.13 m/s plateau").
         ("tracking_mean_lin_vel", 0.0),
     )
