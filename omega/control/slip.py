@@ -370,14 +370,7 @@ def slip_step(env, env_state, ctrl_state: SlipState, ctrl_cfg: SlipConfig = Slip
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)) & jnp.all(jnp.isfinite(obs_t))
     failure = env.failed(ex, leg_valid, finite)
     timeout = step_count >= cfg.episode_steps
-    obs_t = jnp.where(finite, obs_t, 0.0)
-    priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)
-    history = jnp.concatenate([env_state.history[1:], obs_t[None]], axis=0)
-    obs = env._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
-    ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
-    info = {"truncation": (timeout & ~failure).astype(jnp.float32), "failure": failure.astype(jnp.float32),
-            "nonfinite": 1.0 - finite.astype(jnp.float32), "final_obs": obs,
-            "vel_mean": env.running_mean_velocity(env_state.info["vel_mean"], ex["base_lin_vel"][:2], params.period), **ex}
+    obs, history, info = env.finish_step(env_state, obs_t, priv, est_target, ex, failure, timeout, finite)
     env_state = env_state.replace(
         data=data, obs=obs, reward=jnp.float32(0.0), done=(failure | timeout).astype(jnp.float32), info=info,
         step_count=step_count, history=history, rng=k_next,

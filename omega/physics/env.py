@@ -442,11 +442,24 @@ class HopperEnv:
             qvel = data.qvel.at[self.index.base_qvel[:3]].add(dv)
         return data.replace(qvel=qvel), dv
 
-    def running_mean_velocity(self, vel_mean, v_xy, period):
-        """``info["vel_mean"]`` after one control step: the exponential mean (time constant = the
-        commanded period ``period`` [s]) of the base's horizontal velocity ``v_xy`` (2,) [m/s, yaw
-        frame], from the previous mean ``vel_mean``."""
-        return vel_mean + (self.config.control_dt / period) * (v_xy - vel_mean)
+    def finish_step(self, state: EnvState, obs_t, priv, est_target, ex, failure, timeout, finite):
+        """The observation dict, history and ``info`` after one control step from ``state``, given
+        what :meth:`_observe` returned for the new physics state (``obs_t``, ``priv``,
+        ``est_target``, ``ex``), the failure and timeout flags and whether the state is finite
+        (non-finite values become 0). Shared by :meth:`step_no_reset` and the SLIP controller's
+        step, so both give the same ``info``. ``info["vel_mean"]``: the exponential mean (time
+        constant = the commanded period [s]) of the base's horizontal velocity [m/s, yaw frame]."""
+        obs_t = jnp.where(finite, obs_t, 0.0)
+        priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)
+        history = jnp.concatenate([state.history[1:], obs_t[None]], axis=0)
+        obs = self._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
+        prev_mean = state.info["vel_mean"]
+        vel_mean = prev_mean + (self.config.control_dt / state.params.period) * (ex["base_lin_vel"][:2] - prev_mean)
+        ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
+        info = {"truncation": (timeout & ~failure).astype(jnp.float32), "failure": failure.astype(jnp.float32),
+                "nonfinite": 1.0 - finite.astype(jnp.float32), "final_obs": obs,
+                "vel_mean": jnp.where(finite, vel_mean, 0.0), **ex}
+        return obs, history, info
 
     def step_no_reset(self, state: EnvState, action: jnp.ndarray) -> EnvState:
         """One 50 Hz control step without the automatic reset (brax wrappers do their own)."""
@@ -463,14 +476,15 @@ class HopperEnv:
         stance = (ex["phase"] < 0).astype(jnp.float32)
         swing = 1.0 - stance
         speed_err2 = jnp.sum((ex["base_lin_vel"][:2] - state.params.command) ** 2)
-        vel_mean = self.running_mean_velocity(state.info["vel_mean"], ex["base_lin_vel"][:2], state.params.period)
-        mean_err2 = jnp.sum((vel_mean - state.params.command) ** 2)
         rpy = ex["base_rpy"]
         qp = ex["q_parallel"]
         margin = rw.soft_limit_margin_rad
         limit_violation = jnp.sum(jax.nn.relu(self._q_min + margin - qp) + jax.nn.relu(qp - (self._q_max - margin)))
         failure = self.failed(ex, leg_valid, finite)
         failure_f = failure.astype(jnp.float32)
+        timeout = step_count >= cfg.episode_steps
+        obs, history, info = self.finish_step(state, obs_t, priv, est_target, ex, failure, timeout, finite)
+        mean_err2 = jnp.sum((info["vel_mean"] - state.params.command) ** 2)
         terms = {
             "tracking_lin_vel": jnp.exp(-speed_err2 / rw.tracking_sigma**2),
             "tracking_yaw_rate": jnp.exp(-(ex["base_ang_vel"][2] ** 2) / rw.yaw_rate_sigma**2),
@@ -496,22 +510,13 @@ class HopperEnv:
         }
         reward = sum(contrib.values())
         reward = jnp.where(finite & jnp.isfinite(reward), reward, 0.0)
-        timeout = step_count >= cfg.episode_steps
         done = (failure | timeout).astype(jnp.float32)
-        truncation = (timeout & ~failure).astype(jnp.float32)
-        obs_t = jnp.where(finite, obs_t, 0.0)
-        priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)
-        history = jnp.concatenate([state.history[1:], obs_t[None]], axis=0)
-        obs = self._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
         metrics = {n: jnp.where(finite, v, 0.0) for n, v in contrib.items()}
         metrics.update(
             speed_error=jnp.sqrt(speed_err2), contact=ex["contact"], clearance=ex["foot_clearance"],
             leg_invalid=1.0 - leg_valid.astype(jnp.float32), pushed=(jnp.sum(jnp.abs(pushed)) > 0).astype(jnp.float32),
         )
         metrics = {k: jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in metrics.items()}
-        ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
-        info = {"truncation": truncation, "failure": failure_f, "nonfinite": 1.0 - finite.astype(jnp.float32),
-                "final_obs": obs, "vel_mean": jnp.where(finite, vel_mean, 0.0), **ex}
         return state.replace(
             data=data, obs=obs, reward=reward.astype(jnp.float32), done=done, metrics=metrics, info=info,
             step_count=step_count, prev_target=target, history=history, rng=k_next,
