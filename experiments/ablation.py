@@ -82,6 +82,15 @@ def state_from_policies(state, file: Path, runs, preset_name: str):
     for --init-from (also the adapted learning rate where the file holds it; the optimiser and env
     states stay those of ``state``)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
+    def priv_size(stats):  # the privileged part of the critic's input (o_t + privileged)
+        return int(np.shape(stats.mean["privileged_state"])[-1]) - int(np.shape(stats.mean["state"])[-1])
+
+    want = priv_size(state.obs_stats)
+    for (v, seed), g in zip(runs, got):
+        have = priv_size(g["obs_stats"])
+        if have != want:  # e.g. a critic trained without EnvConfig.critic_vel_mean into an env with it
+            raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s critic takes a privileged state of {have} "
+                             f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's)")
     lr = np.asarray(state.learning_rate).copy()
     for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
         if g.get("learning_rate") is not None:
@@ -224,7 +233,11 @@ def main(argv=None):
     stages, final_env = [(0, chunk)], list(a.env)
     for start, assignments in env_from:  # later stages: the same networks and state, another env
         final_env += assignments
-        stages.append((start, make_sweep_chunk(make_trainer(tcfg, training_env(preset, overrides=final_env)), a.sweep)[0]))
+        stage_env = training_env(preset, overrides=final_env)
+        if stage_env.privileged_size != env.privileged_size:  # the critic's input size is fixed at chunk 0
+            raise SystemExit(f"--env-from {start}:{' '.join(assignments)}: the privileged state would change size "
+                             f"({env.privileged_size} -> {stage_env.privileged_size}); set critic_vel_mean with --env")
+        stages.append((start, make_sweep_chunk(make_trainer(tcfg, stage_env), a.sweep)[0]))
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     start_chunk = 0
     if a.init_from and not a.eval_only:

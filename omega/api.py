@@ -182,11 +182,7 @@ def load_policy(path: str, run: Run = ("proposed", 0), preset: str = "cpu", envs
     variant = pick(raw["variant"])
     policy = make_policy(nets, config.normalize_observations, config.obs_clip)
 
-    def policy_fn(obs: Dict[str, jax.Array]) -> jax.Array:
-        obs = dict(obs)
-        if "privileged_state" not in obs:  # not used by the actor; the robot has none
-            lead = jnp.shape(obs["state"])[:-1]
-            obs["privileged_state"] = jnp.zeros(lead + (obs_size + priv_size,), jnp.float32)
+    def policy_fn(obs: Dict[str, jax.Array]) -> jax.Array:  # 'state' and 'history'; the robot has no privileged state
         return policy(params, obs_stats, variant, obs)[0]
 
     iteration = int(np.max(pick(raw["iteration"]))) if "iteration" in raw else None

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from omega.agents.networks import Networks, policy_forward
-from omega.agents.normalization import normalize_obs
+from omega.agents.normalization import normalize_leaf
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
 
@@ -31,11 +31,14 @@ FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in ever
 def make_policy(nets: Networks, normalize: bool = True, obs_clip: float | None = 10.0) -> Callable:
     """``policy(params, obs_stats, variant, obs) -> (action, velocity_estimate, contact_prob)``:
     the actor's mean action (deterministic) and the encoder's explicit estimates (yaw frame,
-    m/s; contact probability)."""
+    m/s; contact probability). ``obs`` needs 'state' and 'history' only: the actor never sees the
+    privileged state, so an env whose privileged state differs in size from the training env's
+    (``EnvConfig.critic_vel_mean``) evaluates the same policy."""
 
     def policy(params, obs_stats, variant, obs):
-        n = normalize_obs(obs_stats, obs, obs_clip, normalize)
-        mean, _, enc = policy_forward(nets, params, n["history"], n["state"], variant)
+        state = normalize_leaf(obs_stats, "state", obs["state"], obs_clip, normalize)
+        history = normalize_leaf(obs_stats, "state", obs["history"], obs_clip, normalize)  # o_t's statistics
+        mean, _, enc = policy_forward(nets, params, history, state, variant)
         return mean, enc.velocity, jax.nn.sigmoid(enc.contact_logit)
 
     return policy

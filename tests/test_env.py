@@ -14,7 +14,7 @@ import pytest
 from omega.kin import fk, jacobian, serial_fk, serial_jacobian
 from omega.physics import robot as rb
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
-from omega.physics.env import HopperEnv
+from omega.physics.env import OBS_SIZE, PRIVILEGED_SIZE, HopperEnv
 from omega.physics.terrain import TerrainConfig, build_heightfield
 from omega.physics.template_model import build_template_model
 
@@ -22,10 +22,12 @@ from omega.physics.template_model import build_template_model
 @pytest.fixture(scope="module")
 def env():
     cfg = EnvConfig(push=PushConfig(random_interval_s=0.0, scheduled_time_s=0.1, scheduled_velocity_m_s=(0.4, 0.0, 0.0)))
-    return HopperEnv(override(cfg, [f"rewards.weights.tracking_mean_lin_vel={MEAN_TRACKING_WEIGHT}"]))
+    return HopperEnv(override(cfg, [f"rewards.weights.tracking_mean_lin_vel={MEAN_TRACKING_WEIGHT}",
+                                    "critic_vel_mean=True"]))
 
 
 MEAN_TRACKING_WEIGHT = 1.5  # on in this module's env (0 by default) to check its reward term
+# and critic_vel_mean on (off by default): the privileged state ends with info["vel_mean"]
 
 
 @pytest.fixture(scope="module")
@@ -224,6 +226,8 @@ def test_bad_configuration_is_rejected(env):
         HopperEnv(EnvConfig(randomization=dataclasses.replace(RandomizationConfig(), friction=(1.0, 0.2))))
     with pytest.raises(ValueError, match="multiple of policy_hz"):
         HopperEnv(EnvConfig(pd_hz=130.0))
+    with pytest.raises(ValueError, match="critic_vel_mean must be True or False"):
+        HopperEnv(EnvConfig(critic_vel_mean=1))
     with pytest.raises(ValueError, match="action must have shape"):
         env.motor_targets(jnp.zeros(2))
 
@@ -369,10 +373,14 @@ def test_running_mean_velocity_and_its_reward(env, fns):
     """info["vel_mean"] is the exponential mean of the yaw-frame v_xy with time constant T,
     recomputed here in numpy from the per-step velocities (through the push at 0.1 s, so it
     changes); the tracking_mean_lin_vel reward is w·exp(−|v̄ − v_cmd|²/σ̄²)·Δt of it; an episode
-    restart zeroes the mean."""
+    restart zeroes the mean. With critic_vel_mean the privileged state is the default one with
+    the recomputed mean appended (its other entries as in the module's o_t and base velocity)."""
     reset, step_no_reset, step = fns
     cfg = env.config
+    assert env.privileged_size == PRIVILEGED_SIZE + 2 and HopperEnv.privileged_size == PRIVILEGED_SIZE
     s = reset(jax.random.PRNGKey(21))
+    assert s.obs["privileged_state"].shape == (OBS_SIZE + PRIVILEGED_SIZE + 2,)
+    np.testing.assert_array_equal(np.asarray(s.obs["privileged_state"][-2:]), np.zeros(2))
     s = s.replace(params=s.params.replace(command=jnp.array([0.2, -0.1])))
     alpha = cfg.control_dt / float(s.params.period)
     ref = np.zeros(2)
@@ -381,9 +389,14 @@ def test_running_mean_velocity_and_its_reward(env, fns):
         s = step_no_reset(s, jnp.asarray(rng.uniform(-0.5, 0.5, 3), jnp.float32))
         ref = ref + alpha * (np.asarray(s.info["base_lin_vel"][:2], np.float64) - ref)
         np.testing.assert_allclose(np.asarray(s.info["vel_mean"]), ref, atol=1e-5)
+        priv = np.asarray(s.obs["privileged_state"])
+        np.testing.assert_allclose(priv[-2:], ref, atol=1e-5)
+        np.testing.assert_array_equal(priv[:OBS_SIZE], np.asarray(s.obs["state"]))
+        np.testing.assert_array_equal(priv[OBS_SIZE:OBS_SIZE + 3], np.asarray(s.info["base_lin_vel"]))
         err2 = np.sum((ref - np.array([0.2, -0.1])) ** 2)
         expect = MEAN_TRACKING_WEIGHT * math.exp(-err2 / cfg.rewards.mean_tracking_sigma ** 2) * cfg.control_dt
         np.testing.assert_allclose(float(s.metrics["tracking_mean_lin_vel"]), expect, rtol=1e-4)
     assert np.linalg.norm(ref) > 0.05  # the push moved it
     ended = step(s.replace(step_count=jnp.int32(cfg.episode_steps - 1)), jnp.zeros(3))
     np.testing.assert_array_equal(np.asarray(ended.info["vel_mean"]), np.zeros(2))
+    np.testing.assert_array_equal(np.asarray(ended.obs["privileged_state"][-2:]), np.zeros(2))

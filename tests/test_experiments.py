@@ -180,3 +180,17 @@ def test_init_from_continues_at_the_chunk_the_policy_reached():
         chunks_trained(np.array([400, 450]), 50, 16)
     with pytest.raises(SystemExit, match="past the budget"):
         chunks_trained(np.array([900]), 50, 16)
+
+
+def test_a_privileged_state_of_another_size_is_refused(tmp_path):
+    """critic_vel_mean makes the critic's input 2 entries longer: continuing a saved 26-entry
+    critic with it on, or switching it on in a later stage, stops with a clear message before
+    any training (not a shape error inside the jitted step)."""
+    from experiments.ablation import main
+
+    policy = "docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz"
+    small = ["--preset", "paper", "--variants", "proposed", "--seeds", "1", "--envs", "4", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match="privileged state of 26 entries, this env's has 28"):
+        main(small + ["--init-from", policy, "--env", "critic_vel_mean=True"])
+    with pytest.raises(SystemExit, match=r"privileged state would change size \(26 -> 28\)"):
+        main(small + ["--env-from", "3:critic_vel_mean=True"])

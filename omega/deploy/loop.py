@@ -559,7 +559,6 @@ class CheckpointPolicy:
         self._f = jax.jit(make_policy(nets, normalize, obs_clip))
         self.params, self.obs_stats = params, obs_stats
         self.variant = jnp.asarray(variant, jnp.float32)
-        self._priv = jnp.zeros((nets.obs_size + nets.privileged_size,), jnp.float32)
         self.info = info or {}
         self.last_velocity = np.zeros(3)
         self.last_contact = 0.0
@@ -573,8 +572,7 @@ class CheckpointPolicy:
 
     def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
         jnp = self._jnp
-        o = {"state": jnp.asarray(obs["state"], jnp.float32), "history": jnp.asarray(obs["history"], jnp.float32),
-             "privileged_state": self._priv}  # normalize_obs wants the key; the actor does not use it
+        o = {"state": jnp.asarray(obs["state"], jnp.float32), "history": jnp.asarray(obs["history"], jnp.float32)}
         a, v, c = self._f(self.params, self.obs_stats, self.variant, o)
         self.last_velocity, self.last_contact = np.asarray(v), float(c)
         return np.asarray(a, dtype=np.float64)

@@ -133,6 +133,11 @@ class EnvConfig:
     kd: float = 0.5  # paper
     episode_length_s: float = 10.0  # chosen for training; evaluation uses 20 s
     history_len: int = 5  # paper: H = 5 (0.1 s)
+    # Chosen: append info["vel_mean"] (2, yaw frame [m/s]) to the critic's privileged state, which
+    # then has PRIVILEGED_SIZE + 2 entries. For runs with the reward term tracking_mean_lin_vel on:
+    # that reward depends on v̄, which o_t and the rest of the privileged state do not hold. Off by
+    # default, so that the saved critics (26 privileged entries) still load and continue.
+    critic_vel_mean: bool = False
     planar: bool = False  # 2D mode: base in the world x–z plane (robot experiments)
     # commands (in-distribution ranges; evaluation may go beyond)
     cmd_vx_range: tuple = (-0.3, 0.3)  # [m/s] chosen
@@ -196,6 +201,8 @@ def validate(cfg: EnvConfig) -> EnvConfig:
             raise ValueError(f"{name} has min {r[0]} > max {r[1]}")
     if cfg.period_range[0] <= 0:
         raise ValueError("gait periods must be positive")
+    if not isinstance(cfg.critic_vel_mean, bool):
+        raise ValueError(f"critic_vel_mean must be True or False, got {cfg.critic_vel_mean!r}")
     if cfg.history_len < 1 or cfg.episode_length_s <= 0:
         raise ValueError("history_len and episode_length_s must be positive")
     unknown = [n for n, _ in cfg.rewards.weights if n not in REWARD_TERMS]

@@ -13,7 +13,9 @@ gait period T [s], previous motor targets a_{t−1} (3) [rad].
 
 ``info["vel_mean"]`` (2) [m/s, yaw frame]: a running mean of the base's horizontal velocity,
 v̄ ← v̄ + (Δt/T)(v_xy − v̄) each control step (time constant = the commanded period T, zero at
-reset); the reward term ``tracking_mean_lin_vel`` scores it against the command.
+reset); the reward term ``tracking_mean_lin_vel`` scores it against the command. With
+``EnvConfig.critic_vel_mean`` it is also the last 2 entries of the privileged state
+(``env.privileged_size`` = PRIVILEGED_SIZE + 2).
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ from omega.physics.terrain import build_heightfield, height_at
 
 OBS_SIZE = 17
 OBS_COMMAND_PERIOD = slice(11, 14)  # v_x, v_y [m/s], T [s] in o_t (and in the privileged state's o_t part)
-PRIVILEGED_SIZE = 26
+PRIVILEGED_SIZE = 26  # without EnvConfig.critic_vel_mean (+2 with it): see env.privileged_size
+VEL_MEAN_SIZE = 2  # info["vel_mean"]: v̄_x, v̄_y [m/s, yaw frame]
 ESTIMATOR_TARGET_SIZE = 4
 ACTION_SIZE = 3
 CONTACT_TOLERANCE_M = 0.002  # chosen: foot counts as touching within 2 mm of the ground
@@ -127,7 +130,7 @@ class HopperEnv:
     functions :meth:`reset` and :meth:`step`."""
 
     observation_size = OBS_SIZE
-    privileged_size = PRIVILEGED_SIZE
+    privileged_size = PRIVILEGED_SIZE  # the default; an instance with critic_vel_mean has + VEL_MEAN_SIZE
     estimator_target_size = ESTIMATOR_TARGET_SIZE
     action_size = ACTION_SIZE
 
@@ -135,6 +138,7 @@ class HopperEnv:
         self.config = validate(config)
         cfg = self.config
         self.history_len = cfg.history_len
+        self.privileged_size = PRIVILEGED_SIZE + (VEL_MEAN_SIZE if cfg.critic_vel_mean else 0)
         self.hfield = None if cfg.terrain.is_flat else build_heightfield(cfg.terrain)
         self.mj_model, self.index = self._build_model()
         self.mjx_model = mjx.put_model(self.mj_model)
@@ -279,12 +283,13 @@ class HopperEnv:
         zeros3 = jnp.zeros(3)
         obs_t, priv, target, extras = self._observe(data, params, jnp.int32(0), prev_target, zeros3, zeros3, k_obs)
         history = jnp.tile(obs_t[None], (cfg.history_len, 1))
-        obs = self._obs_dict(obs_t, history, priv, target)
+        vel_mean = jnp.zeros(VEL_MEAN_SIZE)
+        obs = self._obs_dict(obs_t, history, self._with_vel_mean(priv, vel_mean), target)
         zero = jnp.float32(0.0)
         metrics = {n: zero for n, _ in cfg.rewards.weights}
         metrics.update({k: zero for k in ("speed_error", "contact", "clearance", "leg_invalid", "pushed")})
         info = {"truncation": zero, "failure": zero, "nonfinite": zero, "final_obs": obs,
-                "vel_mean": jnp.zeros(2), **extras}
+                "vel_mean": vel_mean, **extras}
         return EnvState(
             data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info, params=params,
             step_count=jnp.int32(0), prev_target=prev_target, history=history, rng=k_next,
@@ -304,6 +309,10 @@ class HopperEnv:
         # Motor angles only: no Jacobians, no PD (the observation needs neither).
         q_par, in_ws, in_rng = solve_ik(foot_leg, params.leg)
         return q_par, foot_leg, qs, jnp.all(in_ws & in_rng)
+
+    def _with_vel_mean(self, priv, vel_mean):
+        """The privileged part with v̄ appended where ``EnvConfig.critic_vel_mean`` asks for it."""
+        return jnp.concatenate([priv, vel_mean]) if self.config.critic_vel_mean else priv
 
     def _obs_dict(self, obs_t, history, priv, target):
         return {
@@ -452,13 +461,14 @@ class HopperEnv:
         obs_t = jnp.where(finite, obs_t, 0.0)
         priv = jnp.where(jnp.all(jnp.isfinite(priv)), priv, 0.0)
         history = jnp.concatenate([state.history[1:], obs_t[None]], axis=0)
-        obs = self._obs_dict(obs_t, history, priv, jnp.where(finite, est_target, 0.0))
         prev_mean = state.info["vel_mean"]
         vel_mean = prev_mean + (self.config.control_dt / state.params.period) * (ex["base_lin_vel"][:2] - prev_mean)
+        vel_mean = jnp.where(finite, vel_mean, 0.0)
+        obs = self._obs_dict(obs_t, history, self._with_vel_mean(priv, vel_mean), jnp.where(finite, est_target, 0.0))
         ex = {k: jnp.where(finite, v, 0.0) for k, v in ex.items()}
         info = {"truncation": (timeout & ~failure).astype(jnp.float32), "failure": failure.astype(jnp.float32),
                 "nonfinite": 1.0 - finite.astype(jnp.float32), "final_obs": obs,
-                "vel_mean": jnp.where(finite, vel_mean, 0.0), **ex}
+                "vel_mean": vel_mean, **ex}
         return obs, history, info
 
     def step_no_reset(self, state: EnvState, action: jnp.ndarray) -> EnvState:
