@@ -28,11 +28,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from omega.agents.critic_input import widen_critic_input  # noqa: E402
 from omega.agents.runner import run_stages  # noqa: E402
 from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
+from omega.physics.env import OBS_COMMAND_PERIOD, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
     add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, write_json,
@@ -75,12 +77,14 @@ def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, ove
 METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "flight_fraction")
 
 
-def state_from_policies(state, file: Path, runs, preset_name: str):
+def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic: bool = False):
     """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
     for --init-from (also the adapted learning rate where the file holds it; the optimiser and env
-    states stay those of ``state``)."""
+    states stay those of ``state``). ``widen_critic``: a saved critic without the 2 entries of
+    ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
+    v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
     def priv_size(stats):  # the privileged part of the critic's input (o_t + privileged)
         return int(np.shape(stats.mean["privileged_state"])[-1]) - int(np.shape(stats.mean["state"])[-1])
@@ -88,9 +92,15 @@ def state_from_policies(state, file: Path, runs, preset_name: str):
     want = priv_size(state.obs_stats)
     for (v, seed), g in zip(runs, got):
         have = priv_size(g["obs_stats"])
-        if have != want:  # e.g. a critic trained without EnvConfig.critic_vel_mean into an env with it
+        if widen_critic and want - have == VEL_MEAN_SIZE:
+            cmd = slice(OBS_COMMAND_PERIOD.start, OBS_COMMAND_PERIOD.start + VEL_MEAN_SIZE)  # v_x, v_y of o_t
+            st = g["obs_stats"]
+            g["params"], g["obs_stats"] = widen_critic_input(g["params"], st, np.asarray(st.mean["state"])[cmd],
+                                                             np.asarray(st.std["state"])[cmd])
+        elif have != want:  # e.g. a critic trained without EnvConfig.critic_vel_mean into an env with it
             raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s critic takes a privileged state of {have} "
-                             f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's)")
+                             f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's, "
+                             "or --widen-critic to add v̄ to a saved critic)")
     lr = np.asarray(state.learning_rate).copy()
     for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
         if g.get("learning_rate") is not None:
@@ -203,6 +213,9 @@ def main(argv=None):
                         "policies file (e.g. the policies.npz of a --train-only call whose checkpoints are gone) and its "
                         "adapted learning rate where saved; the optimisers and environments start fresh, the iteration "
                         "count goes on from the file's; a checkpoint in --out wins (resume)")
+    p.add_argument("--widen-critic", action="store_true",
+                   help="with --init-from and --env critic_vel_mean=True: give a saved critic that lacks the running "
+                        "mean velocity its 2 inputs (zero weights at first, so the same values)")
     p.add_argument("--single-stage", action="store_true",
                    help="train with --env only, without the preset's later stages (the paper preset raises the "
                         "tracking weight x3 for its last quarter; an explicit --env-from replaces those stages)")
@@ -241,7 +254,7 @@ def main(argv=None):
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     start_chunk = 0
     if a.init_from and not a.eval_only:
-        state = state_from_policies(state, Path(a.init_from), runs, a.preset)
+        state = state_from_policies(state, Path(a.init_from), runs, a.preset, widen_critic=a.widen_critic)
         start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
         print(f"[ablation] runs start from {a.init_from} (iteration {start_chunk * tcfg.iterations_per_chunk}, "
               f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments) unless --out holds a checkpoint", flush=True)

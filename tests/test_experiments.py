@@ -1,5 +1,9 @@
 """Experiment helpers that compute reported numbers: checked on synthetic signals with known answers."""
 
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -194,3 +198,32 @@ def test_a_privileged_state_of_another_size_is_refused(tmp_path):
         main(small + ["--init-from", policy, "--env", "critic_vel_mean=True"])
     with pytest.raises(SystemExit, match=r"privileged state would change size \(26 -> 28\)"):
         main(small + ["--env-from", "3:critic_vel_mean=True"])
+
+
+def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
+    """--widen-critic: the saved 26-entry critic of a docs policy, continued in an env with
+    critic_vel_mean, gives the saved critic's values (through load_policy's own networks) for any
+    v̄; the actor is the saved one."""
+    from experiments.ablation import state_from_policies
+    from experiments.common import PRESETS, init_sweep, train_config, training_env
+    from omega.agents.normalization import normalize_leaf
+    from omega.agents.train import make_trainer
+    from omega.api import load_policy
+
+    policy = Path("docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz")
+    preset = dict(PRESETS["paper"], num_envs=4)
+    env = training_env(preset, overrides=["critic_vel_mean=True"])
+    trainer = make_trainer(train_config(preset), env)
+    state = state_from_policies(init_sweep(trainer, [("proposed", 0)]), policy, [("proposed", 0)], "paper",
+                                widen_critic=True)
+    _, saved = load_policy(str(policy), ("proposed", 0), preset="paper")
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(0.0, 1.0, (8, env.observation_size + 26)), jnp.float32)
+    v_bar = jnp.asarray(rng.uniform(-0.4, 0.4, (8, 2)), jnp.float32)
+    old = saved["networks"].critic.apply(saved["params"]["critic"], normalize_leaf(saved["obs_stats"], "privileged_state", x, None))
+    one = jax.tree.map(lambda a: a[0], state)
+    new = trainer.networks.critic.apply(one.params["critic"], normalize_leaf(one.obs_stats, "privileged_state",
+                                                                          jnp.concatenate([x, v_bar], 1), None))
+    np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(one.params["actor"]["params"]["mean"]["kernel"]),
+                                  np.asarray(saved["params"]["actor"]["params"]["mean"]["kernel"]))
