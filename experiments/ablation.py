@@ -86,6 +86,7 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
     v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
+
     def priv_size(stats):  # the privileged part of the critic's input (o_t + privileged)
         return int(np.shape(stats.mean["privileged_state"])[-1]) - int(np.shape(stats.mean["state"])[-1])
 
