@@ -34,6 +34,9 @@
 # carry .whl + F, then restore here with `sed -i '\#^/docs/$#d' .git/info/exclude; git reset -q -- docs`
 # (tried in 8 calls of that session with the 26 MB file: none was refused for size, but no machine came).
 # Since commit c2734c8 (ninth session) the continuation trains the preset's chunks 9..16 (before, from chunk 1).
+# The same continuation with the mean-velocity reward and the critic seeing v̄ (eleventh session; best on the CPU):
+# ABL_ARGS="--init-from runs/xfer/paper400_policies.npz --env critic_vel_mean=True --widen-critic
+#   --env-from 12:rewards.weights.tracking_lin_vel=6.0 --env-from 12:rewards.weights.tracking_mean_lin_vel=6.0".
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
