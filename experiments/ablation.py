@@ -87,12 +87,10 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
 
-    def priv_size(stats):  # the privileged part of the critic's input (o_t + privileged)
-        return int(np.shape(stats.mean["privileged_state"])[-1]) - int(np.shape(stats.mean["state"])[-1])
-
-    want = priv_size(state.obs_stats)
+    mean = state.obs_stats.mean  # the critic's input is o_t + the privileged part
+    want = int(np.shape(mean["privileged_state"])[-1]) - int(np.shape(mean["state"])[-1])
     for (v, seed), g in zip(runs, got):
-        have = priv_size(g["obs_stats"])
+        have = g["networks"].privileged_size  # as load_policy read it off the saved statistics
         if widen_critic and want - have == VEL_MEAN_SIZE:
             cmd = slice(OBS_COMMAND_PERIOD.start, OBS_COMMAND_PERIOD.start + VEL_MEAN_SIZE)  # v_x, v_y of o_t
             st = g["obs_stats"]

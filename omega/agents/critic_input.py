@@ -19,11 +19,6 @@ import numpy as np
 from omega.agents.normalization import ObsStats
 
 
-def _count(stats: ObsStats) -> float:
-    c = stats.count
-    return float(np.asarray(c.hi, np.float64) * 2.0 ** 32 + np.asarray(c.lo, np.float64)) if hasattr(c, "hi") else float(c)
-
-
 def widen_critic_input(params: Dict[str, Any], obs_stats: ObsStats, prior_mean, prior_std) -> Tuple[Dict[str, Any], ObsStats]:
     """``(params, obs_stats)`` of one run with ``len(prior_mean)`` entries appended to the critic's
     input (the end of ``'privileged_state'``).
@@ -52,7 +47,7 @@ def widen_critic_input(params: Dict[str, Any], obs_stats: ObsStats, prior_mean, 
     critic = {**params["critic"], "params": {**params["critic"]["params"], "trunk": trunk}}
     new_params = {**params, "critic": critic}
 
-    n = _count(obs_stats)
+    n = float(int(obs_stats.count))  # brax's UInt64 sample count
 
     def append(tree, values):
         return {**tree, "privileged_state": jnp.concatenate([jnp.asarray(tree["privileged_state"]),
