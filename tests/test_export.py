@@ -295,7 +295,7 @@ def test_evaluator_speed_errors_match_the_trace():
     ("ablation_gpu_osc_ft_estimation_only_seed0.npz", 1650, "estimation_only"),
     ("ablation_paper400_proposed_seed0.npz", 400, "proposed"), ("ablation_paper800_cpu1024_proposed_seed0.npz", 800, "proposed"),
     ("ablation_vmean_cpu1024_proposed_seed0.npz", 1200, "proposed"),
-    ("ablation_vmean_cvm_cpu1024_proposed_seed0.npz", 1200, "proposed")])
+    ("ablation_vmean_cvm_cpu1024_proposed_seed0.npz", 1400, "proposed")])
 def test_docs_policies_load(name, iteration, variant):
     """Every policy file that docs/results.md cites loads as the paper preset's networks, holds the
     mask of the variant the docs name and the PPO iteration they give."""
