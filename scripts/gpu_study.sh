@@ -37,6 +37,9 @@
 # The same continuation with the mean-velocity reward and the critic seeing v̄ (eleventh session; best on the CPU):
 # ABL_ARGS="--init-from runs/xfer/paper400_policies.npz --env critic_vel_mean=True --widen-critic
 #   --env-from 12:rewards.weights.tracking_lin_vel=6.0 --env-from 12:rewards.weights.tracking_mean_lin_vel=6.0".
+# Twelfth session (CPU): from a phase-locked policy the same term keeps the hop on the clock (docs/results.md); on a GPU,
+# lock first and add the term late, e.g. the 2-seed recipe of 2026-12-16 to 1,350 it., then --env critic_vel_mean=True
+# --widen-critic --env rewards.weights.tracking_lin_vel=6.0 --env rewards.weights.tracking_mean_lin_vel=6.0 from its policies.npz.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
