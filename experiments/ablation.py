@@ -18,8 +18,9 @@ from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
 
 cpu_safe_xla_flags()
 
-import argparse  # noqa: E402
+import argparse
 import csv  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -81,8 +82,8 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
-    for --init-from (also the adapted learning rate where the file holds it; the optimiser and env
-    states stay those of ``state``). ``widen_critic``: a saved critic without the 2 entries of
+    for --init-from (also the adapted learning rate where the file holds it, which --init-from
+    then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of ``state``). ``widen_critic``: a saved critic without the 2 entries of
     ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
     v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
@@ -108,6 +109,29 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
                          variant=stack_trees([g["variant"] for g in got]),
                          iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype),
                          learning_rate=jnp.asarray(lr, state.learning_rate.dtype))
+
+
+def init_from_warmup(tcfg, init_from: bool, train_assignments=()):
+    """``tcfg`` for a continuation: with --init-from the optimisers start fresh, so the
+    adaptive learning rate is held from rising for the first iteration's steps
+    (``ppo.lr_warmup_steps = num_epochs * num_minibatches``; PPOConfig says why) unless
+    --train sets ``ppo.lr_warmup_steps`` itself."""
+    if not init_from or any(str(t).split("=")[0].strip() == "ppo.lr_warmup_steps" for t in train_assignments):
+        return tcfg
+    steps = tcfg.ppo.num_epochs * tcfg.ppo.num_minibatches
+    return dataclasses.replace(tcfg, ppo=dataclasses.replace(tcfg.ppo, lr_warmup_steps=steps))
+
+
+def fresh_optimiser_rate(state, ppo):
+    """--init-from starts fresh optimisers: with the KL-adaptive schedule the learning rate
+    restarts at ``ppo.min_lr`` (a saved, adapted rate was tuned to a warm Adam; a fresh one
+    moves every weight by the full rate) and ``init_from_warmup`` holds it there for the
+    first iteration; the schedule then raises it by ``lr_factor`` per minibatch. Measured on
+    the 1,650-iteration GPU policy (docs/results.md): a first-iteration KL of 9.3 from the
+    initial 1e-3, 2.0 with the hold alone, 0.004 from min_lr. A fixed schedule keeps its rate."""
+    if ppo.lr_schedule != "adaptive":
+        return state
+    return state.replace(learning_rate=jnp.full_like(state.learning_rate, ppo.min_lr))
 
 
 def chunks_trained(iterations, iterations_per_chunk: int, num_chunks: int) -> int:
@@ -235,7 +259,7 @@ def main(argv=None):
     env_from = parse_env_from(a.env_from, preset["num_chunks"])
     t_start = time.perf_counter()
     env = training_env(preset, overrides=a.env)
-    tcfg = train_config(preset)
+    tcfg = init_from_warmup(train_config(preset), bool(a.init_from) and not a.eval_only, preset.get("train", ()))
     trainer = make_trainer(tcfg, env)
     state = init_sweep(trainer, runs)
     print(f"[ablation] {len(runs)} runs ({', '.join(variants)} x {preset['seeds']} seeds), {tcfg.num_envs} envs each, "
@@ -253,10 +277,12 @@ def main(argv=None):
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     start_chunk = 0
     if a.init_from and not a.eval_only:
-        state = state_from_policies(state, Path(a.init_from), runs, a.preset, widen_critic=a.widen_critic)
+        state = fresh_optimiser_rate(state_from_policies(state, Path(a.init_from), runs, a.preset,
+                                                         widen_critic=a.widen_critic), tcfg.ppo)
         start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
         print(f"[ablation] runs start from {a.init_from} (iteration {start_chunk * tcfg.iterations_per_chunk}, "
-              f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments) unless --out holds a checkpoint", flush=True)
+              f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments, the learning rate from "
+              f"{tcfg.ppo.min_lr:g}, held for {tcfg.ppo.lr_warmup_steps} steps) unless --out holds a checkpoint", flush=True)
     if not a.eval_only:
         state, _ = run_stages(stages, state, preset["num_chunks"], str(out / "train"), print_fn=lambda s: print(s, flush=True),
                               time_budget_s=time_budget_s(a), start_chunk=start_chunk)

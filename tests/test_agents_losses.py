@@ -185,6 +185,9 @@ def test_adaptive_learning_rate_rule():
     np.testing.assert_allclose(adapt_learning_rate(lr, 0.01, 0.01, 1.5, 1e-5, 1e-2), 1e-3, rtol=1e-6)
     np.testing.assert_allclose(adapt_learning_rate(jnp.float32(1e-2), 0.0, 0.01, 1.5, 1e-5, 1e-2), 1e-2, rtol=1e-6)
     np.testing.assert_allclose(adapt_learning_rate(jnp.float32(1e-5), 1.0, 0.01, 1.5, 1e-5, 1e-2), 1e-5, rtol=1e-6)
+    # allow_increase=False (ppo.lr_warmup_steps): a small KL leaves lr as it is, a large one still lowers it
+    np.testing.assert_allclose(adapt_learning_rate(lr, 0.001, 0.01, 1.5, 1e-5, 1e-2, allow_increase=False), 1e-3, rtol=1e-6)
+    np.testing.assert_allclose(adapt_learning_rate(lr, 0.05, 0.01, 1.5, 1e-5, 1e-2, allow_increase=False), 1e-3 / 1.5, rtol=1e-6)
 
 
 def synthetic_estimation_data(key, n, dt=0.1):

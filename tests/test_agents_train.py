@@ -158,3 +158,27 @@ def test_train_is_init_plus_chunks(compiled):
     assert all(a.shape == b.shape and a.dtype == b.dtype for a, b in
                zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(ref)))
     assert metrics["episode_return"].shape == (3 * CONFIG.iterations_per_chunk,)
+
+
+def test_lr_warmup_holds_the_adaptive_rate_while_adam_is_fresh(compiled):
+    """ppo.lr_warmup_steps: while the policy optimiser's Adam count is below it, the KL-adaptive
+    schedule never raises the learning rate; after it, the rate rises again. Checked against the
+    same start without the hold, where the rule (KL ~ 0 at lr = min_lr) raises it in the first
+    iteration. One iteration = num_epochs * num_minibatches optimiser steps."""
+    import dataclasses
+    ppo = CONFIG.ppo
+    steps = ppo.num_epochs * ppo.num_minibatches
+    held = compiled_trainer(dataclasses.replace(CONFIG, ppo=dataclasses.replace(ppo, lr_warmup_steps=steps)), ENV)
+
+    def first_chunk(c):
+        state = c.init(jax.random.PRNGKey(3), VARIANTS["proposed"])
+        state = state.replace(learning_rate=jnp.asarray(ppo.min_lr, state.learning_rate.dtype))
+        _, m = c.train_chunk(state)
+        return np.asarray(m["learning_rate"]), np.asarray(m["approx_kl"])
+
+    lr_free, _ = first_chunk(compiled)
+    lr_held, kl_held = first_chunk(held)
+    assert lr_free[0] > 1.4 * ppo.min_lr, lr_free  # the rule raised it within iteration 1
+    assert lr_held[0] <= ppo.min_lr * (1 + 1e-6), lr_held  # held: only lowering was allowed
+    assert kl_held[0] < 0.5 * ppo.desired_kl, kl_held  # ...though the KL asked for a raise
+    assert lr_held[1] > 1.4 * lr_held[0], lr_held  # Adam count >= steps: the rate rises again

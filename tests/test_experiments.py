@@ -186,6 +186,39 @@ def test_init_from_continues_at_the_chunk_the_policy_reached():
         chunks_trained(np.array([900]), 50, 16)
 
 
+def test_init_from_holds_the_learning_rate_for_one_iteration():
+    """--init-from starts fresh optimisers, so the ablation sets ppo.lr_warmup_steps to one
+    iteration's optimiser steps and restarts the adaptive rate at min_lr; a --train setting of
+    the steps wins; without --init-from nothing changes; a bad value is refused at the boundary."""
+    from experiments.ablation import init_from_warmup
+    from experiments.common import with_train_settings
+    from omega.agents.config import PPOConfig, TrainConfig
+
+    cfg = TrainConfig(ppo=PPOConfig(num_epochs=5, num_minibatches=4))
+    assert init_from_warmup(cfg, True).ppo.lr_warmup_steps == 20
+    assert init_from_warmup(cfg, False) is cfg
+    own = with_train_settings(cfg, ["ppo.lr_warmup_steps=3"], "--train")
+    assert init_from_warmup(own, True, ["ppo.lr_warmup_steps=3"]).ppo.lr_warmup_steps == 3
+    with pytest.raises(SystemExit, match="lr_warmup_steps"):
+        with_train_settings(cfg, ["ppo.lr_warmup_steps=-1"], "--train")
+
+    # ...and the rate restarts at min_lr (adaptive schedule), whatever the file saved; a fixed one is kept
+    import dataclasses
+
+    import flax
+    from experiments.ablation import fresh_optimiser_rate
+
+    @flax.struct.dataclass
+    class S:
+        learning_rate: jnp.ndarray
+
+    saved = S(learning_rate=jnp.asarray([5.8e-4, 2.6e-4], jnp.float32))
+    np.testing.assert_allclose(np.asarray(fresh_optimiser_rate(saved, cfg.ppo).learning_rate), [cfg.ppo.min_lr] * 2, rtol=1e-6)
+    assert fresh_optimiser_rate(saved, cfg.ppo).learning_rate.dtype == jnp.float32
+    fixed = dataclasses.replace(cfg.ppo, lr_schedule="fixed")
+    np.testing.assert_array_equal(np.asarray(fresh_optimiser_rate(saved, fixed).learning_rate), np.asarray(saved.learning_rate))
+
+
 def test_a_privileged_state_of_another_size_is_refused(tmp_path):
     """critic_vel_mean makes the critic's input 2 entries longer: continuing a saved 26-entry
     critic with it on, or switching it on in a later stage, stops with a clear message before

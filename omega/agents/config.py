@@ -69,6 +69,14 @@ class PPOConfig:
       desired_kl: target KL(old || new) per minibatch for the adaptive schedule.
       lr_factor: multiplicative step of the adaptive schedule (1.5 in rsl_rl).
       min_lr, max_lr: clamp of the adaptive learning rate.
+      lr_warmup_steps: optimiser steps (the actor-critic Adam's own count) during which the
+        adaptive schedule may lower the learning rate but not raise it; 0 = off (default).
+        Why: the schedule sees KL = 0 at the first minibatch of every iteration and raises lr;
+        with a fresh Adam (moments of one gradient: every weight moves by the full lr) the
+        first iteration of a continuation of a trained, low-noise policy then ran away
+        (measured: KL 9.3, clip fraction 0.94, against 0.004 with lr held; docs/results.md).
+        experiments.ablation sets one iteration's steps (num_epochs * num_minibatches) for
+        --init-from. A run resumed from a checkpoint restores Adam's count, so it is unaffected.
       max_grad_norm: global gradient-norm clip (optax.clip_by_global_norm), applied to the
         actor+critic gradient and, separately, to the encoder+decoder gradient.
       num_epochs: passes over each rollout batch.
@@ -89,6 +97,7 @@ class PPOConfig:
     lr_factor: float = 1.5
     min_lr: float = 1e-5
     max_lr: float = 1e-2
+    lr_warmup_steps: int = 0
     max_grad_norm: float = 1.0
     num_epochs: int = 5
     num_minibatches: int = 4
@@ -190,6 +199,9 @@ class TrainConfig:
             raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {self.reset_mode!r}")
         if self.ppo.lr_schedule not in ("fixed", "adaptive"):
             raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
+        w = self.ppo.lr_warmup_steps
+        if isinstance(w, bool) or not isinstance(w, int) or w < 0:
+            raise ValueError(f"ppo.lr_warmup_steps must be an int >= 0, got {w!r}")
         for name in ("num_envs", "num_steps", "iterations_per_chunk", "num_chunks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

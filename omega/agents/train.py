@@ -100,11 +100,12 @@ def _all_finite(tree) -> jax.Array:
 
 
 def adapt_learning_rate(lr: jax.Array, kl: jax.Array, desired_kl: float, factor: float,
-                        min_lr: float, max_lr: float) -> jax.Array:
+                        min_lr: float, max_lr: float, allow_increase=True) -> jax.Array:
     """rsl_rl's KL-adaptive rule: lr /= factor if kl > 2·desired, lr *= factor if
-    kl < desired/2, clamped to [min_lr, max_lr]."""
+    kl < desired/2 (only where ``allow_increase``, a bool or bool array), clamped to
+    [min_lr, max_lr]."""
     lr = jnp.where(kl > 2.0 * desired_kl, lr / factor, lr)
-    lr = jnp.where(kl < 0.5 * desired_kl, lr * factor, lr)
+    lr = jnp.where((kl < 0.5 * desired_kl) & allow_increase, lr * factor, lr)
     return jnp.clip(lr, min_lr, max_lr)
 
 
@@ -152,8 +153,9 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
         batch, key = xs
         (loss, aux), grads = grad_fn(params, nets, batch, variant, ppo, est, key)
         if ppo.lr_schedule == "adaptive":
+            warm = optax.tree_utils.tree_get(p_opt, "count") >= ppo.lr_warmup_steps
             lr = adapt_learning_rate(lr, aux["kl"], ppo.desired_kl, ppo.lr_factor,
-                                     ppo.min_lr, ppo.max_lr)
+                                     ppo.min_lr, ppo.max_lr, allow_increase=warm)
         p_grads, e_grads = _subtree(grads, POLICY_KEYS), _subtree(grads, ESTIMATOR_KEYS)
         p_upd, p_opt = policy_tx.update(p_grads, p_opt)
         e_upd, e_opt = estimator_tx.update(e_grads, e_opt)
