@@ -34,6 +34,8 @@
 # carry .whl + F, then restore here with `sed -i '\#^/docs/$#d' .git/info/exclude; git reset -q -- docs`
 # (tried in 8 calls of that session with the 26 MB file: none was refused for size, but no machine came).
 # Since commit c2734c8 (ninth session) the continuation trains the preset's chunks 9..16 (before, from chunk 1).
+# Since commit 785be97 (twelfth session) --init-from restarts the learning rate at its floor and holds it for one
+# iteration (fresh Adam; docs/agents.md): runs continued after that are not comparable to earlier continuations' first chunk.
 # The same continuation with the mean-velocity reward and the critic seeing v̄ (eleventh session; best on the CPU):
 # ABL_ARGS="--init-from runs/xfer/paper400_policies.npz --env critic_vel_mean=True --widen-critic
 #   --env-from 12:rewards.weights.tracking_lin_vel=6.0 --env-from 12:rewards.weights.tracking_mean_lin_vel=6.0".
