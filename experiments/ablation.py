@@ -18,7 +18,7 @@ from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
 
 cpu_safe_xla_flags()
 
-import argparse
+import argparse  # noqa: E402
 import csv  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
@@ -83,7 +83,8 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
     for --init-from (also the adapted learning rate where the file holds it, which --init-from
-    then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of ``state``). ``widen_critic``: a saved critic without the 2 entries of
+    then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of
+    ``state``). ``widen_critic``: a saved critic without the 2 entries of
     ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
     v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
