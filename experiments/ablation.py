@@ -82,8 +82,9 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
-    for --init-from (the learning rate, optimiser and env states stay those of ``state``; a
-    saved adapted rate is not used, --init-from restarts it: ``fresh_optimiser_rate``). ``widen_critic``: a saved critic without the 2 entries of
+    for --init-from (also the adapted learning rate where the file holds it, which --init-from
+    then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of
+    ``state``). ``widen_critic``: a saved critic without the 2 entries of
     ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
     v̄'s statistics start from those of the command it tracks)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
@@ -101,9 +102,14 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
             raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s critic takes a privileged state of {have} "
                              f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's, "
                              "or --widen-critic to add v̄ to a saved critic)")
+    lr = np.asarray(state.learning_rate).copy()
+    for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
+        if g.get("learning_rate") is not None:
+            lr[i] = g["learning_rate"]
     return state.replace(params=stack_trees([g["params"] for g in got]), obs_stats=stack_trees([g["obs_stats"] for g in got]),
                          variant=stack_trees([g["variant"] for g in got]),
-                         iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype))
+                         iteration=jnp.asarray([g["iteration"] or 0 for g in got], state.iteration.dtype),
+                         learning_rate=jnp.asarray(lr, state.learning_rate.dtype))
 
 
 def init_from_warmup(tcfg, init_from: bool, train_assignments=()):
