@@ -38,7 +38,7 @@ from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from omega.physics.env import OBS_COMMAND_PERIOD, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
     add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
-    training_env, write_json,
+    training_env, with_train_settings, write_json,
 )
 
 # Evaluation grid (chosen): training ranges are vx ∈ [−0.3, 0.3] m/s, T ∈ [0.36, 0.44] s.
@@ -115,12 +115,14 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
 def init_from_warmup(tcfg, init_from: bool, train_assignments=()):
     """``tcfg`` for a continuation: with --init-from the optimisers start fresh, so the
     adaptive learning rate is held from rising for the first iteration's steps
-    (``ppo.lr_warmup_steps = num_epochs * num_minibatches``; PPOConfig says why) unless
-    --train sets ``ppo.lr_warmup_steps`` itself."""
-    if not init_from or any(str(t).split("=")[0].strip() == "ppo.lr_warmup_steps" for t in train_assignments):
+    (``ppo.lr_warmup_steps = num_epochs * num_minibatches``; PPOConfig says why). The --train
+    assignments that built ``tcfg`` are applied again on top, so one that sets
+    ``ppo.lr_warmup_steps`` itself wins."""
+    if not init_from:
         return tcfg
     steps = tcfg.ppo.num_epochs * tcfg.ppo.num_minibatches
-    return dataclasses.replace(tcfg, ppo=dataclasses.replace(tcfg.ppo, lr_warmup_steps=steps))
+    held = dataclasses.replace(tcfg, ppo=dataclasses.replace(tcfg.ppo, lr_warmup_steps=steps))
+    return with_train_settings(held, train_assignments, "--train")
 
 
 def fresh_optimiser_rate(state, ppo):
