@@ -9,7 +9,10 @@ starting again with the same --out resumes), then evaluates each policy on a gri
 speed × gait period, inside the training ranges and beyond them (out of distribution).
 
 Outputs in --out: train/ (checkpoints, metrics.jsonl), eval.csv, eval.json, heatmap_speed_error.png,
-heatmap_survived.png, summary.md.
+heatmap_survived.png, summary.md, for the randomized robot (every episode a draw from the training
+randomization) and, by default (--eval-robot), the same for the nominal robot (no randomization:
+eval_nominal.csv, heatmap_speed_error_nominal.png, heatmap_survived_nominal.png; both in summary.md
+and eval.json).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from omega.physics.env import OBS_COMMAND_PERIOD, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
-    add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    EVAL_ROBOTS, add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, with_train_settings, write_json,
 )
 
@@ -48,10 +51,11 @@ CPU_GRID_SPEEDS = (-0.3, 0.0, 0.3, 0.5)
 CPU_GRID_PERIODS = (0.36, 0.40, 0.48)
 
 
-def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=()):
-    """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes.
+def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=(), robot: str = "randomized"):
+    """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes,
+    on the ``robot`` of experiments.common.EVAL_ROBOTS (the same episode keys for both robots).
     Returns dict of arrays with shape (runs, len(periods), len(speeds), episodes)."""
-    env = eval_env(preset, overrides=overrides)
+    env = eval_env(preset, overrides=overrides, robot=robot)
     policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
     steps = int(round(preset["eval_seconds"] * env.config.policy_hz))
     evaluate = make_evaluator(env, policy, steps)
@@ -76,6 +80,43 @@ def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, ove
 
 
 METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "flight_fraction")
+# Output names and headings per evaluation robot (experiments.common.EVAL_ROBOTS): the randomized
+# robot's files keep the names they had before the nominal robot was added.
+ROBOT_SUFFIX = {"randomized": "", "nominal": "_nominal"}
+ROBOT_TITLE = {"randomized": "Randomized robot (each episode a draw from the training randomization)",
+               "nominal": "Nominal robot (no randomization: nominal parameters, no latency, no sensor noise)"}
+ROBOTS_NOTE = ("Randomized robot: every episode draws the training ranges of RandomizationConfig (masses, CoM, "
+               "friction, motor strength, PD gains, latency, sensor noise, leg lengths); nominal robot: "
+               "RandomizationConfig.off(), the modelled robot of omega_robot.md with friction 0.8. Same episodes "
+               "(keys, commands, initial states) on both.")
+
+
+def tabulate(res, runs, variants, speeds, periods, env_cfg):
+    """The tables of one robot's evaluation ``res`` (evaluate_sweep's arrays): ``(rows, per_variant,
+    summary, ranking)``: one CSV row per (variant, cell) with the mean over seeds and episodes and
+    the std across seeds; per variant the (periods, speeds) grid of each metric (mean over seeds);
+    per variant the ID and OOD means ± std across seeds; the variants by ID speed error, best first."""
+    rows, per_variant, summary = [], {}, {}
+    id_mask = np.array([[in_distribution(s, p_, env_cfg) for s in speeds] for p_ in periods])
+    for v in variants:
+        idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
+        seed_means = {k: np.nanmean(res[k][idx], axis=-1) for k in METRICS}
+        per_variant[v] = {k: np.nanmean(x, axis=0) for k, x in seed_means.items()}
+        for i, per in enumerate(periods):
+            for j, spd in enumerate(speeds):
+                rows.append({
+                    "variant": v, "speed": spd, "period": per, "in_distribution": bool(id_mask[i, j]),
+                    **{f"{k}_mean": float(np.nanmean(seed_means[k][:, i, j])) for k in seed_means},
+                    **{f"{k}_std_seeds": float(np.nanstd(seed_means[k][:, i, j])) for k in seed_means},
+                })
+
+        def agg(key, mask):
+            per_seed = [float(np.nanmean(res[key][i][mask])) for i in idx]
+            return {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)), "per_seed": per_seed}
+        summary[v] = {"id": {k: agg(k, id_mask) for k in METRICS},
+                      "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "period_speed_error", "survived")}}
+    ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
+    return rows, per_variant, summary, ranking
 
 
 def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic: bool = False):
@@ -160,7 +201,7 @@ def in_distribution(speed, period, env_cfg):
     return env_cfg.cmd_vx_range[0] <= speed <= env_cfg.cmd_vx_range[1] and env_cfg.period_range[0] <= period <= env_cfg.period_range[1]
 
 
-def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
+def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg, suffix: str = "", robot: str = "randomized"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -190,8 +231,8 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg):
             if ids and ips:
                 ax.add_patch(Rectangle((min(ids) - 0.5, min(ips) - 0.5), len(ids), len(ips), fill=False, lw=2, ec="k", ls="--"))
         fig.colorbar(im, ax=axes[0].tolist(), label=label, shrink=0.9)
-        fig.suptitle(f"Ablation: {label} (mean over seeds; dashed = training range)")
-        path = out_dir / f"heatmap_{metric}.png"
+        fig.suptitle(f"Ablation: {label}, {robot} robot (mean over seeds; dashed = training range)")
+        path = out_dir / f"heatmap_{metric}{suffix}.png"
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
         files.append(path)
@@ -242,6 +283,10 @@ def main(argv=None):
     p.add_argument("--widen-critic", action="store_true",
                    help="with --init-from and --env critic_vel_mean=True: give a saved critic that lacks the running "
                         "mean velocity its 2 inputs (zero weights at first, so the same values)")
+    p.add_argument("--eval-robot", choices=(*EVAL_ROBOTS, "both"), default="both",
+                   help="evaluate on the randomized robot (each episode a draw from the training randomization), on "
+                        "the nominal robot (no randomization, latency or sensor noise), or both (default; a table, "
+                        "CSV and heatmaps each: eval.csv / eval_nominal.csv)")
     p.add_argument("--single-stage", action="store_true",
                    help="train with --env only, without the preset's later stages (the paper preset raises the "
                         "tracking weight x3 for its last quarter; an explicit --env-from replaces those stages)")
@@ -312,8 +357,13 @@ def main(argv=None):
     env_steps = iterations * tcfg.num_envs * tcfg.num_steps
     speeds = CPU_GRID_SPEEDS if a.preset == "cpu" else GRID_SPEEDS
     periods = CPU_GRID_PERIODS if a.preset == "cpu" else GRID_PERIODS
-    print(f"[ablation] evaluating {len(runs)} policies on {len(speeds)}x{len(periods)} cells x {preset['eval_episodes']} episodes", flush=True)
-    res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env)
+    robots = EVAL_ROBOTS if a.eval_robot == "both" else (a.eval_robot,)
+    tables = {}
+    for robot in robots:
+        print(f"[ablation] evaluating {len(runs)} policies on the {robot} robot: {len(speeds)}x{len(periods)} cells x "
+              f"{preset['eval_episodes']} episodes", flush=True)
+        res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env, robot=robot)
+        tables[robot] = tabulate(res, runs, variants, speeds, periods, env.config)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
     calls = [json.loads(x) for x in (out / TIMING_FILE).read_text().splitlines() if x.strip()]
@@ -323,40 +373,22 @@ def main(argv=None):
     calls = [c for c in calls if c.get("device", dev) == dev]
     t_study = sum(c["train_seconds"] for c in calls) + (t_total - t_train)
 
-    # ---- tables
-    rows = []
-    per_variant = {}
-    for v in variants:
-        idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
-        seed_means = {k: np.nanmean(res[k][idx], axis=-1) for k in METRICS}
-        per_variant[v] = {k: np.nanmean(x, axis=0) for k, x in seed_means.items()}
-        for i, per in enumerate(periods):
-            for j, spd in enumerate(speeds):
-                rows.append({
-                    "variant": v, "speed": spd, "period": per, "in_distribution": in_distribution(spd, per, env.config),
-                    **{f"{k}_mean": float(np.nanmean(seed_means[k][:, i, j])) for k in seed_means},
-                    **{f"{k}_std_seeds": float(np.nanstd(seed_means[k][:, i, j])) for k in seed_means},
-                })
-    with open(out / "eval.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    summary = {}
-    for v in variants:
-        idx = [i for i, (rv, _) in enumerate(runs) if rv == v]
-        id_mask = np.array([[in_distribution(s, p_, env.config) for s in speeds] for p_ in periods])
-        def agg(key, mask):
-            per_seed = [float(np.nanmean(res[key][i][mask])) for i in idx]
-            return {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)), "per_seed": per_seed}
-        summary[v] = {"id": {k: agg(k, id_mask) for k in METRICS},
-                      "ood": {k: agg(k, ~id_mask) for k in ("speed_error", "period_speed_error", "survived")}}
-    ranking = sorted(variants, key=lambda v: summary[v]["id"]["speed_error"]["mean"])
-    write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary": summary, "ranking_by_id_speed_error": ranking,
+    files, figs = [], []
+    for robot, (rows, per_variant, _, _) in tables.items():
+        with open(out / f"eval{ROBOT_SUFFIX[robot]}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        files.append(f"eval{ROBOT_SUFFIX[robot]}.csv")
+        figs += plot_heatmaps(out, per_variant, speeds, periods, env.config, ROBOT_SUFFIX[robot], robot)
+    first = robots[0]  # the top-level summary of eval.json: the randomized robot's unless only the nominal ran
+    write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary_robot": first,
+                                   "summary": tables[first][2], "ranking_by_id_speed_error": tables[first][3],
+                                   "by_robot": {r: {"summary": t[2], "ranking_by_id_speed_error": t[3]} for r, t in tables.items()},
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
                                    "calls": len(calls), "preset": preset, "env_overrides": a.env, "env_from": a.env_from,
                                    "iterations_trained": iterations, "env_steps_per_run": env_steps, "init_from": a.init_from,
                                    "device": jax.devices()[0].device_kind})
-    figs = plot_heatmaps(out, per_variant, speeds, periods, env.config)
     lines = [f"# Ablation ({a.preset} preset)", "",
              f"{len(runs)} runs, {preset['num_envs']} envs each, {iterations} PPO iterations ({env_steps / 1e6:.1f} M env steps per run; "
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
@@ -365,22 +397,27 @@ def main(argv=None):
              + (f" Continued (--init-from) from {a.init_from}: the env-step count and the wall time are this "
                 "batch's and this folder's; the saved policy's own training is not in them." if a.init_from else "")
              + (f" Training env: --env {a.env}" if a.env else "")
-             + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from), "",
-             "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "
-             "hop period (ID) [s] | cycles with flight (ID) |",
-             "|---|---|---|---|---|---|---|---|"]
-    for v in variants:
-        s = summary[v]
-        f = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"  # noqa: E731
-        lines.append(f"| {v} | {f(s['id']['speed_error'])} | {f(s['id']['period_speed_error'])} | {f(s['id']['survived'])} | {f(s['ood']['speed_error'])} | "
-                     f"{f(s['ood']['survived'])} | {f(s['id']['hop_period_s'])} | {f(s['id']['flight_fraction'])} |")
-    lines += ["", f"Ranking by in-distribution speed error (best first): {' > '.join(ranking)}. Spread is ± std across seeds. "
-              "Speed error: mean |v_xy − v_cmd| per step; period-mean: the same for the mean velocity of each whole "
-              "window of one commanded period T (omega.evaluation).",
+             + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from)]
+    head = len(lines)
+    for robot, (_, _, summary, ranking) in tables.items():
+        lines += ["", f"## {ROBOT_TITLE[robot]}", "",
+                  "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "
+                  "hop period (ID) [s] | cycles with flight (ID) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for v in variants:
+            s = summary[v]
+            f = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"  # noqa: E731
+            lines.append(f"| {v} | {f(s['id']['speed_error'])} | {f(s['id']['period_speed_error'])} | {f(s['id']['survived'])} | "
+                         f"{f(s['ood']['speed_error'])} | {f(s['ood']['survived'])} | {f(s['id']['hop_period_s'])} | "
+                         f"{f(s['id']['flight_fraction'])} |")
+        lines += ["", f"Ranking by in-distribution speed error (best first): {' > '.join(ranking)}."]
+    shown = len(lines)
+    lines += ["", "Spread is ± std across seeds. Speed error: mean |v_xy − v_cmd| per step; period-mean: the same for the "
+              "mean velocity of each whole window of one commanded period T (omega.evaluation). " + ROBOTS_NOTE,
               "", *[f"![{p.stem}]({p.name})" for p in figs]]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[:4 + 2 + len(variants) + 2]))
-    print(f"[ablation] wrote {out}/summary.md, eval.csv, eval.json, {', '.join(p.name for p in figs)}")
+    print("\n".join(lines[:head] + lines[head:shown]))
+    print(f"[ablation] wrote {out}/summary.md, {', '.join(files)}, eval.json, {', '.join(p.name for p in figs)}")
 
 
 if __name__ == "__main__":

@@ -112,12 +112,25 @@ def training_env(preset: dict, planar: bool = False, overrides=()) -> HopperEnv:
     return HopperEnv(cfg)
 
 
+# The robots an evaluation can run on (``eval_env``'s ``robot``): "randomized", every episode a draw
+# from the training ranges of RandomizationConfig (with any --env change to them); "nominal", the
+# robot of omega_robot.md as modelled, RandomizationConfig.off(): nominal masses, CoM, gains, leg
+# lengths and motor strength, friction 0.8, no actuation latency and no sensor noise.
+EVAL_ROBOTS = ("randomized", "nominal")
+
+
 def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None, terrain: TerrainConfig | None = None,
-             overrides=()) -> HopperEnv:
-    """The evaluation env (flat unless ``terrain``, no random pushes), ``--env`` overrides applied on top."""
+             overrides=(), robot: str = "randomized") -> HopperEnv:
+    """The evaluation env (flat unless ``terrain``, no random pushes), ``--env`` overrides applied on
+    top; ``robot`` one of ``EVAL_ROBOTS`` ("nominal" turns the randomization off after the overrides)."""
+    if robot not in EVAL_ROBOTS:
+        raise ValueError(f"robot {robot!r}: choose from {EVAL_ROBOTS}")
     cfg = EnvConfig(terrain=terrain or TerrainConfig(), planar=planar, episode_length_s=preset["eval_seconds"] + 1.0,
                     push=push or PushConfig(random_interval_s=0.0))
-    return HopperEnv(override(cfg, overrides))
+    cfg = override(cfg, overrides)
+    if robot == "nominal":
+        cfg = dataclasses.replace(cfg, randomization=RandomizationConfig.off())
+    return HopperEnv(cfg)
 
 
 def train_config(preset: dict) -> TrainConfig:

@@ -11,7 +11,9 @@ off alone, the rest on). Per item and command: the mean speed error
 over the episode after the first ``--settle`` seconds, in the yaw frame; mean ± std across
 episodes, i.e. across the random draws of that item), and the same offsets of the policy's own
 velocity estimate (an offset that the estimate shows too is one the policy sees and leaves
-uncorrected; one it does not show is the estimator's). Writes ``dr_sensitivity.json``, ``.csv`` and
+uncorrected; one it does not show is the estimator's), and the per-step error after settling split
+by time scale (``error_split``: the error of each period's mean velocity, and the swing of the
+velocity within each period about that mean). Writes ``dr_sensitivity.json``, ``.csv`` and
 a bar chart ``dr_sensitivity.png`` into ``--out``.
 """
 
@@ -68,6 +70,27 @@ def offsets(base_lin_vel: np.ndarray, alive: np.ndarray, command: np.ndarray, se
     n = np.maximum(w.sum(1), 1.0)
     mean = (v * w[..., None]).sum(1) / n[:, None]
     return {"vx_offset": mean[:, 0] - command[0], "vy_offset": mean[:, 1] - command[1]}
+
+
+def error_split(base_lin_vel: np.ndarray, alive: np.ndarray, command: np.ndarray, window: int, settle_steps: int) -> Dict[str, float]:
+    """The per-step speed error split by time scale, from a recorded trace (``base_lin_vel``
+    (episodes, steps, 3) [m/s] yaw frame, ``alive`` (episodes, steps)), over the whole windows of
+    ``window`` steps (one commanded period) after ``settle_steps`` in which the robot is alive
+    throughout: ``step`` the mean |v_xy − v_cmd| per step; ``period_mean`` the mean |v̄_w − v_cmd|
+    of the window means v̄_w (the steady part); ``within_period`` the mean |v_xy − v̄_w| (the swing
+    within each hop, which a policy with no steady offset at all would still show in ``step``)."""
+    v = base_lin_vel[:, settle_steps:, :2]
+    a = alive[:, settle_steps:].astype(bool)
+    n = (v.shape[1] // window) * window
+    vw = v[:, :n].reshape(v.shape[0], -1, window, 2)
+    ok = a[:, :n].reshape(a.shape[0], -1, window).all(-1)  # (episodes, windows)
+    if not ok.any():
+        return {"step": float("nan"), "period_mean": float("nan"), "within_period": float("nan")}
+    vbar = vw.mean(2, keepdims=True)
+    cmd = np.asarray(command, np.float64)[:2]
+    return {"step": float(np.linalg.norm(vw - cmd, axis=-1).mean(-1)[ok].mean()),
+            "period_mean": float(np.linalg.norm(vbar[:, :, 0] - cmd, axis=-1)[ok].mean()),
+            "within_period": float(np.linalg.norm(vw - vbar, axis=-1).mean(-1)[ok].mean())}
 
 
 def plot(rows, path: Path, title: str) -> Path:
@@ -138,16 +161,20 @@ def main(argv=None):
             alive, settle = np.asarray(tr["alive"]), int(round(a.settle / dt))
             off = offsets(np.asarray(tr["base_lin_vel"]), alive, cmd, settle)
             est = offsets(np.asarray(tr["velocity_estimate"]), alive, cmd, settle)  # the offsets the policy itself sees
+            split = error_split(np.asarray(tr["base_lin_vel"]), alive, cmd, int(round(a.period / dt)), settle)
             rows.append({"item": item, "command": c, "speed_error": float(np.mean(r["speed_error"])),
                          "survived": float(np.mean(r["survived"])),
                          "vx_offset_mean": float(np.mean(off["vx_offset"])), "vx_offset_std": float(np.std(off["vx_offset"])),
                          "vy_offset_mean": float(np.mean(off["vy_offset"])), "vy_offset_std": float(np.std(off["vy_offset"])),
-                         "vx_est_offset_mean": float(np.mean(est["vx_offset"])), "vy_est_offset_mean": float(np.mean(est["vy_offset"]))})
+                         "vx_est_offset_mean": float(np.mean(est["vx_offset"])), "vy_est_offset_mean": float(np.mean(est["vy_offset"])),
+                         "step_error_settled": split["step"], "period_mean_error": split["period_mean"],
+                         "within_period_error": split["within_period"]})
         mine = [x for x in rows if x["item"] == item]
         print(f"[dr_sensitivity] {item:26s} speed error " + " ".join(f"{x['command']:+.2f}:{x['speed_error']:.3f}" for x in mine)
               + " | v_x offset " + " ".join(f"{x['vx_offset_mean']:+.3f}±{x['vx_offset_std']:.3f}" for x in mine)
               + " | v_y " + " ".join(f"{x['vy_offset_mean']:+.3f}±{x['vy_offset_std']:.3f}" for x in mine)
               + " | estimated v_x, v_y offsets " + " ".join(f"{x['vx_est_offset_mean']:+.3f},{x['vy_est_offset_mean']:+.3f}" for x in mine)
+              + " | period-mean / within-period error " + " ".join(f"{x['period_mean_error']:.3f}/{x['within_period_error']:.3f}" for x in mine)
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

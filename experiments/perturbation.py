@@ -1,5 +1,6 @@
-"""Push recovery (the paper's simulation figure): the proposed policy commanded at 0.2 m/s forward
-with T = 0.4 s, a +0.4 m/s push on the base linear velocity at t = 5.7 s.
+"""Push recovery (the paper's simulation figure): the proposed policy (or another variant's run,
+``--variant``) commanded at 0.2 m/s forward with T = 0.4 s, a +0.4 m/s push on the base linear
+velocity at t = 5.7 s, on the randomized robot (or the nominal one, ``--robot nominal``).
 
     python -m experiments.perturbation --policy runs/ablation [--out runs/perturbation]
 
@@ -11,6 +12,9 @@ the first period end after the push from which the periods of the next 2 s stay 
 (``recovery_time_s``). The strict variant (``recovery_time_strict_s``) asks every later period
 of the trace to stay inside: over a 20 s trace it also counts excursions that the gait makes
 without any push (the band holds ~95 % of the pre-push periods), so it is reported next to it.
+The tolerance variant (``recovery_time_tolerance_s``) is the band definition with the speed band
+at least SPEED_TOLERANCE_M_S (0.05 m/s, the ablation issue's speed target): on a quiet robot the
+pre-push band alone can be far tighter than the tolerance the policy is judged by.
 
 ``--trials N`` (default 8) runs N episodes that differ in their random draws (domain
 randomization, sensor noise, initial state; trial i uses PRNGKey(i)) and reports the median
@@ -33,9 +37,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from omega.evaluation import make_evaluator  # noqa: E402
-from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import PRESETS, load_policy_or_exit, write_json  # noqa: E402
+from experiments.common import EVAL_ROBOTS, PRESETS, load_policy_or_exit, write_json  # noqa: E402
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
 PAPER_COMMAND_M_S = (0.2, 0.0)
@@ -48,6 +52,10 @@ DEFAULT_SECONDS = 20.0  # chosen: tells recoveries up to 12.3 s after the push (
 PRE_PUSH_WINDOW_S = 3.0  # chosen: band estimated from the 3 s before the push
 BAND_SIGMAS = 2.0  # chosen
 RECOVERY_HOLD_S = 2.0  # chosen: inside both bands for 2 s (5 periods at T = 0.4 s) counts as recovered
+# The second definition's floor on the speed band [m/s]: the ablation issue's speed-error target
+# (0.05 m/s). A quiet robot (the nominal one) has a pre-push band of ~0.02 m/s, tighter than the
+# speed tolerance the policy is judged by, so the band definition alone asks more of it than of a noisy one.
+SPEED_TOLERANCE_M_S = 0.05
 
 
 def period_means(t, x, period):
@@ -73,18 +81,21 @@ def pre_push_bands(t, speed_err, sched_err, period, push_t):
     return _bands(tt, se, period_means(t, sched_err, period)[1], push_t)
 
 
-def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: float | None = RECOVERY_HOLD_S):
+def recovery_time(t, speed_err, sched_err, period, push_t, alive=None, hold_s: float | None = RECOVERY_HOLD_S,
+                  min_speed_band: float = 0.0):
     """Recovery time [s] after ``push_t`` by the band definition in the module docstring: the
     first period end after the push from which every period ending within ``hold_s`` seconds
     (``None``: every later period) is inside both bands. NaN if it never recovers within the
     trace, or only where less than ``hold_s`` of trace is left to tell (a 10 s trace with the push
     at 5.7 s can tell recoveries up to 2.3 s); a period in which the robot has fallen is never
-    inside the band."""
+    inside the band. ``min_speed_band`` [m/s] is a floor on the speed band (SPEED_TOLERANCE_M_S for
+    the tolerance variant)."""
     tt, se = period_means(t, speed_err, period)
     pe = period_means(t, sched_err, period)[1]
     band_s, band_p = _bands(tt, se, pe, push_t)
     if not np.isfinite(band_s):
         return float("nan")
+    band_s = max(band_s, min_speed_band)
     inside = (se <= band_s) & (pe <= band_p)
     if alive is not None:
         inside &= period_means(t, alive, period)[1] >= 1.0  # alive in every step of the period
@@ -119,14 +130,19 @@ def trial_recovery(tr: dict) -> dict:
     band_s, band_p = pre_push_bands(*args)
     return {"recovery_time_s": recovery_time(*args, tr["alive"]),
             "recovery_time_strict_s": recovery_time(*args, tr["alive"], hold_s=None),
+            "recovery_time_tolerance_s": recovery_time(*args, tr["alive"], min_speed_band=SPEED_TOLERANCE_M_S),
             "speed_band_m_s": band_s, "schedule_band": band_p}
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="runs/ablation",
-                   help="an ablation output folder (checkpoints or policies.npz; uses its proposed run) or a policies file")
-    p.add_argument("--seed", type=int, default=0, help="which seed of the proposed variant")
+                   help="an ablation output folder (checkpoints or policies.npz; uses the run of --variant and --seed) or a policies file")
+    p.add_argument("--seed", type=int, default=0, help="which seed of the variant")
+    p.add_argument("--variant", default="proposed", help="which variant's run (default: proposed, the paper's)")
+    p.add_argument("--robot", choices=EVAL_ROBOTS, default="randomized",
+                   help="randomized: each trial a draw from the training randomization (default); nominal: none, "
+                        "no latency, no sensor noise (experiments.common.EVAL_ROBOTS)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with (network config)")
     p.add_argument("--out", default="runs/perturbation", help="output folder")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
@@ -137,9 +153,11 @@ def main(argv=None):
     if a.trials < 1:
         raise SystemExit("[perturbation] --trials must be >= 1")
     enable_compilation_cache()
-    info = load_policy_or_exit(a.policy, ("proposed", a.seed), a.preset, "perturbation")
-    meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"]}
-    env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
+    info = load_policy_or_exit(a.policy, (a.variant, a.seed), a.preset, "perturbation")
+    meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"],
+            "variant": a.variant, "seed": a.seed, "robot": a.robot}
+    rz = RandomizationConfig.off() if a.robot == "nominal" else RandomizationConfig()
+    env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, randomization=rz, push=PushConfig(
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
@@ -151,6 +169,7 @@ def main(argv=None):
     trials = [dict(trial_recovery({k: v[i] for k, v in traces.items()}), survived=bool(res["survived"][i]))
               for i in range(a.trials)]
     summary = summarize_recoveries([x["recovery_time_s"] for x in trials])
+    summary_tol = summarize_recoveries([x["recovery_time_tolerance_s"] for x in trials])
     tr = {k: v[0] for k, v in traces.items()}
     t, stance = tr["t"], tr["phase"] < 0
     rec, rec_strict = trials[0]["recovery_time_s"], trials[0]["recovery_time_strict_s"]
@@ -159,6 +178,9 @@ def main(argv=None):
     survived = float(np.mean([x["survived"] for x in trials]))
     write_json(out / "perturbation.json", {"recovery_time_median_s": summary["median_s"], "recovered_fraction": summary["recovered_fraction"],
                                            "recovered_within_paper_fraction": summary["within_target_fraction"],
+                                           "recovery_time_tolerance_median_s": summary_tol["median_s"],
+                                           "recovered_within_paper_fraction_tolerance": summary_tol["within_target_fraction"],
+                                           "speed_tolerance_m_s": SPEED_TOLERANCE_M_S,
                                            "survived_fraction": survived, "paper_recovery_s": PAPER_RECOVERY_S,
                                            "recovery_hold_s": RECOVERY_HOLD_S, "trials": trials,
                                            "command": PAPER_COMMAND_M_S, "period": PAPER_PERIOD_S, "push_time": PAPER_PUSH_TIME_S,
@@ -187,14 +209,16 @@ def main(argv=None):
         x.axvline(PAPER_PUSH_TIME_S, color="k", ls=":")
         if np.isfinite(rec):
             x.axvline(PAPER_PUSH_TIME_S + rec, color="g", ls=":")
-    fig.suptitle(f"Push +{PAPER_PUSH_M_S} m/s at {PAPER_PUSH_TIME_S} s, trial 0: recovery {rec:.2f} s "
+    fig.suptitle(f"{a.variant} seed {a.seed}, {a.robot} robot. Push +{PAPER_PUSH_M_S} m/s at {PAPER_PUSH_TIME_S} s, trial 0: recovery {rec:.2f} s "
                  f"(inside the bands for {RECOVERY_HOLD_S:g} s; for the rest of the trace: {rec_strict:.2f} s)\n"
                  f"{a.trials} trials: median {summary['median_s']:.2f} s, within {PAPER_RECOVERY_S:g} s (paper): "
                  f"{summary['within_target_fraction']:.0%}, survived {survived:.0%}")
     fig.savefig(out / "perturbation.png", dpi=120, bbox_inches="tight")
     print(f"[perturbation] {a.trials} trials: survived {survived:.0%}, recovery median {summary['median_s']:.2f} s, "
           f"within {PAPER_RECOVERY_S:g} s {summary['within_target_fraction']:.0%}, recovered {summary['recovered_fraction']:.0%}; "
-          f"per trial {[round(x['recovery_time_s'], 2) for x in trials]}; wrote {out}/perturbation.png, perturbation.json, trace.npz")
+          f"per trial {[round(x['recovery_time_s'], 2) for x in trials]}; with the speed band at least "
+          f"{SPEED_TOLERANCE_M_S:g} m/s: median {summary_tol['median_s']:.2f} s, within {PAPER_RECOVERY_S:g} s "
+          f"{summary_tol['within_target_fraction']:.0%}, per trial {[round(x['recovery_time_tolerance_s'], 2) for x in trials]}; wrote {out}/perturbation.png, perturbation.json, trace.npz")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,15 @@
 # Twelfth session (CPU): from a phase-locked policy the same term keeps the hop on the clock (docs/results.md); on a GPU,
 # lock first and add the term late, e.g. the 2-seed recipe of 2026-12-16 to 1,350 it., then --env critic_vel_mean=True
 # --widen-critic --env rewards.weights.tracking_lin_vel=6.0 --env rewards.weights.tracking_mean_lin_vel=6.0 from its policies.npz.
+# Fourteenth session (2026-12-17): runs/xfer/paper400_policies.npz (never in git) was not in the checkout, so the
+# preset's second half cannot be continued; the full preset from scratch is TRAIN_ONLY=1 ABL_ARGS="" ABL_CHUNKS=""
+# in one call, then the same without TRAIN_ONLY on the warm machine (~1,100 s of device time in all). With less
+# time: the best policy on the clock, one run at 4,096 envs (1.7 MB, carry .whl + that file copied to runs/):
+#   EVAL_RESERVE=120 PLOT_SEEDS=1 ABL_ARGS="--variants estimation_only --seeds 1 --envs 4096
+#   --init-from runs/est_b_policies.npz --env critic_vel_mean=True --env rewards.weights.tracking_lin_vel=6.0
+#   --env rewards.weights.tracking_mean_lin_vel=6.0" ABL_CHUNKS="--chunks 100" bash scripts/gpu_study.sh ablation 575
+# (runs/est_b_policies.npz = docs/policies/ablation_lock_vmean_est_cpu1024_estimation_only_seed0.npz). Since that
+# session the evaluation runs on both robots (--eval-robot both): keep EVAL_RESERVE about twice what it was.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.

@@ -40,6 +40,25 @@ def test_recovery_time_on_a_synthetic_push():
     assert recovery_time(t, speed_err, sched_err, period, push, hold_s=4.0) == rec  # ends with the trace
 
 
+def test_recovery_with_the_speed_band_floored_at_the_tolerance():
+    """A quiet gait (pre-push speed error 0.01 m/s, no spread) that, after the push, settles at
+    0.03 m/s for good: outside its own band forever, inside the 0.05 m/s tolerance from the end
+    of the disturbance on; a settled error above the tolerance is outside both."""
+    from experiments.perturbation import SPEED_TOLERANCE_M_S
+
+    dt, period, push = 0.02, 0.4, 5.7
+    t = np.arange(1, 1001) * dt  # 20 s
+    sched = np.zeros(t.size)
+    err = np.full(t.size, 0.01)
+    err[t > push] = 0.03
+    err[(t > push) & (t <= push + 1.2)] = 0.3  # 3 periods disturbed
+    assert np.isnan(recovery_time(t, err, sched, period, push))  # 0.03 > its own band (0.011)
+    rec = recovery_time(t, err, sched, period, push, min_speed_band=SPEED_TOLERANCE_M_S)
+    assert 1.2 < rec <= 1.2 + 2 * period + 1e-9  # the end of the first whole clean period
+    high = np.where(t > push + 1.2, SPEED_TOLERANCE_M_S + 0.01, err)
+    assert np.isnan(recovery_time(t, high, sched, period, push, min_speed_band=SPEED_TOLERANCE_M_S))
+
+
 def test_recovery_summary_over_trials():
     """Median with never-recovered trials ranked last, and the fractions, on hand-counted cases."""
     nan = float("nan")
@@ -260,3 +279,97 @@ def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(one.params["actor"]["params"]["mean"]["kernel"]),
                                   np.asarray(saved["params"]["actor"]["params"]["mean"]["kernel"]))
+
+
+def test_nominal_eval_robot_draws_the_modelled_robot_every_episode():
+    """eval_env(robot="nominal"): every episode's parameters are those of the MJCF model and the
+    config (masses, CoM, friction 0.8, gains, no latency, no noise), whatever the key and even
+    where --env widened a range; the randomized robot draws them from the (overridden) ranges."""
+    from experiments.common import PRESETS, eval_env
+    from omega.physics.config import EnvConfig
+
+    wide = ["randomization.com_offset_m=(-0.03,0.03)"]
+    nom = eval_env(PRESETS["cpu"], overrides=wide, robot="nominal")
+    rnd = eval_env(PRESETS["cpu"], overrides=wide)
+    assert rnd.config.randomization.com_offset_m == (-0.03, 0.03)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    body_mass, body_ipos = np.asarray(nom.mj_model.body_mass), np.asarray(nom.mj_model.body_ipos)  # the MJCF's
+    kp, kd = EnvConfig().kp, EnvConfig().kd
+    for k in keys:
+        p = nom._sample_params(k)
+        np.testing.assert_allclose(np.asarray(p.body_mass), body_mass, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(p.body_ipos), body_ipos, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(p.kp), [kp] * 3, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(p.kd), [kd] * 3, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(p.motor_strength), [1.0] * 3)
+        assert int(p.latency) == 0 and float(p.noise_scale) == 0.0
+        assert abs(float(p.friction_value) - 0.8) < 1e-6
+    base = rnd.index.base_body
+    com = np.stack([np.asarray(rnd._sample_params(k).body_ipos[base]) - body_ipos[base] for k in keys])
+    assert np.abs(com).max() > 0.01  # beyond the default ±1 cm: the override reached the randomized robot
+    assert np.abs(com).max() <= 0.03 + 1e-6
+    with pytest.raises(ValueError, match="robot 'real'"):
+        eval_env(PRESETS["cpu"], robot="real")
+
+
+def test_ablation_tables_from_synthetic_results():
+    """tabulate: ID/OOD means over each seed's cells, then mean ± std across seeds, the ranking
+    by ID speed error, and one CSV row per (variant, cell), on arrays with known answers."""
+    from experiments.ablation import METRICS, tabulate
+    from omega.physics.config import EnvConfig
+
+    cfg = EnvConfig()
+    speeds = [cfg.cmd_vx_range[0] - 0.2, 0.0, cfg.cmd_vx_range[1]]  # the first speed is OOD
+    periods = [cfg.period_range[0], cfg.period_range[1] + 0.1]  # the second period is OOD
+    runs = [("proposed", 0), ("proposed", 1), ("latent_only", 0), ("latent_only", 1)]
+    shape = (len(runs), len(periods), len(speeds), 3)  # 3 episodes
+    res = {k: np.zeros(shape) for k in METRICS}
+    # speed error: the value is (run index + 1) in ID cells, 10 x that in OOD cells
+    idm = np.zeros((len(periods), len(speeds)), bool)
+    idm[0, 1:] = True
+    for r in range(len(runs)):
+        res["speed_error"][r] = np.where(idm[..., None], r + 1.0, 10.0 * (r + 1.0))
+    res["survived"][:] = 1.0
+    res["survived"][1, 0, 2, 0] = 0.0  # one fall in an ID cell of run 1: that cell's mean is 2/3
+    rows, per_variant, summary, ranking = tabulate(res, runs, ["proposed", "latent_only"], speeds, periods, cfg)
+    assert ranking == ["proposed", "latent_only"]
+    s = summary["proposed"]["id"]["speed_error"]
+    assert s["per_seed"] == [1.0, 2.0] and s["mean"] == 1.5 and abs(s["std"] - 0.5) < 1e-12
+    assert summary["latent_only"]["ood"]["speed_error"]["mean"] == 35.0
+    sv = summary["proposed"]["id"]["survived"]
+    np.testing.assert_allclose(sv["per_seed"], [1.0, (1.0 + 2.0 / 3.0) / 2.0])
+    assert len(rows) == 2 * len(periods) * len(speeds)
+    cell = [x for x in rows if x["variant"] == "proposed" and x["period"] == periods[0] and x["speed"] == speeds[2]][0]
+    assert cell["in_distribution"] and abs(cell["survived_mean"] - 5.0 / 6.0) < 1e-12
+    assert abs(cell["survived_std_seeds"] - 1.0 / 6.0) < 1e-12
+    assert not [x for x in rows if x["speed"] == speeds[0]][0]["in_distribution"]
+    np.testing.assert_allclose(per_variant["latent_only"]["speed_error"], np.where(idm, 3.5, 35.0))
+
+
+def test_error_split_of_a_swinging_velocity():
+    """error_split on v_x = v_cmd + offset + A·sin(2πk/N): the period-mean error is |offset|, the
+    within-period error the closed-form mean of |A·sin| over N samples (2A·cot(π/N)/N for even N);
+    with no offset the per-step error equals it; windows with a fall are left out."""
+    from experiments.dr_sensitivity import error_split
+
+    n, periods, amp, settle = 20, 6, 0.1, 4
+    k = np.arange(settle + n * periods)
+    swing = amp * np.sin(2 * np.pi * (k - settle) / n)
+    cmd = np.array([0.3, 0.0])
+    v = np.zeros((2, k.size, 3))
+    v[0, :, 0] = cmd[0] + 0.04 + swing
+    v[1, :, 0] = cmd[0] + swing
+    v[:, :settle, :] = 5.0  # the settling steps are left out
+    alive = np.ones((2, k.size))
+    v[1, -n:, 1] = 9.0
+    alive[1, -3:] = 0.0  # episode 1 falls in its last window: that window is left out
+    within = 2 * amp / np.tan(np.pi / n) / n
+    s0 = error_split(v[:1], alive[:1], cmd, n, settle)
+    assert abs(s0["period_mean"] - 0.04) < 1e-12 and abs(s0["within_period"] - within) < 1e-12
+    assert s0["step"] > max(s0["period_mean"], s0["within_period"])
+    s1 = error_split(v[1:], alive[1:], cmd, n, settle)
+    assert abs(s1["period_mean"]) < 1e-12 and abs(s1["within_period"] - within) < 1e-12
+    assert abs(s1["step"] - within) < 1e-12
+    both = error_split(v, alive, cmd, n, settle)  # 6 + 5 windows
+    assert abs(both["period_mean"] - 0.04 * 6 / 11) < 1e-12
+    assert np.isnan(error_split(v[1:], np.zeros((1, k.size)), cmd, n, settle)["step"])
