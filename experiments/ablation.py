@@ -398,7 +398,6 @@ def main(argv=None):
                 "batch's and this folder's; the saved policy's own training is not in them." if a.init_from else "")
              + (f" Training env: --env {a.env}" if a.env else "")
              + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from)]
-    head = len(lines)
     for robot, (_, _, summary, ranking) in tables.items():
         lines += ["", f"## {ROBOT_TITLE[robot]}", "",
                   "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "
@@ -416,7 +415,7 @@ def main(argv=None):
               "mean velocity of each whole window of one commanded period T (omega.evaluation). " + ROBOTS_NOTE,
               "", *[f"![{p.stem}]({p.name})" for p in figs]]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[:head] + lines[head:shown]))
+    print("\n".join(lines[:shown]))  # the tables, without the notes and figure links
     print(f"[ablation] wrote {out}/summary.md, {', '.join(files)}, eval.json, {', '.join(p.name for p in figs)}")
 
 

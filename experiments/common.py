@@ -119,18 +119,21 @@ def training_env(preset: dict, planar: bool = False, overrides=()) -> HopperEnv:
 EVAL_ROBOTS = ("randomized", "nominal")
 
 
+def with_robot(cfg: EnvConfig, robot: str) -> EnvConfig:
+    """``cfg`` on the evaluation ``robot`` of ``EVAL_ROBOTS``: unchanged for "randomized", with
+    ``RandomizationConfig.off()`` for "nominal"; ValueError for another name."""
+    if robot not in EVAL_ROBOTS:
+        raise ValueError(f"robot {robot!r}: choose from {EVAL_ROBOTS}")
+    return dataclasses.replace(cfg, randomization=RandomizationConfig.off()) if robot == "nominal" else cfg
+
+
 def eval_env(preset: dict, planar: bool = False, push: PushConfig | None = None, terrain: TerrainConfig | None = None,
              overrides=(), robot: str = "randomized") -> HopperEnv:
     """The evaluation env (flat unless ``terrain``, no random pushes), ``--env`` overrides applied on
-    top; ``robot`` one of ``EVAL_ROBOTS`` ("nominal" turns the randomization off after the overrides)."""
-    if robot not in EVAL_ROBOTS:
-        raise ValueError(f"robot {robot!r}: choose from {EVAL_ROBOTS}")
+    top; ``robot`` one of ``EVAL_ROBOTS`` (``with_robot``, after the overrides)."""
     cfg = EnvConfig(terrain=terrain or TerrainConfig(), planar=planar, episode_length_s=preset["eval_seconds"] + 1.0,
                     push=push or PushConfig(random_interval_s=0.0))
-    cfg = override(cfg, overrides)
-    if robot == "nominal":
-        cfg = dataclasses.replace(cfg, randomization=RandomizationConfig.off())
-    return HopperEnv(cfg)
+    return HopperEnv(with_robot(override(cfg, overrides), robot))
 
 
 def train_config(preset: dict) -> TrainConfig:

@@ -37,9 +37,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from omega.evaluation import make_evaluator  # noqa: E402
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig  # noqa: E402
+from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import EVAL_ROBOTS, PRESETS, load_policy_or_exit, write_json  # noqa: E402
+from experiments.common import EVAL_ROBOTS, PRESETS, load_policy_or_exit, with_robot, write_json  # noqa: E402
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
 PAPER_COMMAND_M_S = (0.2, 0.0)
@@ -142,7 +142,7 @@ def main(argv=None):
     p.add_argument("--variant", default="proposed", help="which variant's run (default: proposed, the paper's)")
     p.add_argument("--robot", choices=EVAL_ROBOTS, default="randomized",
                    help="randomized: each trial a draw from the training randomization (default); nominal: none, "
-                        "no latency, no sensor noise (experiments.common.EVAL_ROBOTS)")
+                        "no latency, no sensor noise (experiments.common.with_robot)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="preset the policy was trained with (network config)")
     p.add_argument("--out", default="runs/perturbation", help="output folder")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
@@ -156,9 +156,8 @@ def main(argv=None):
     info = load_policy_or_exit(a.policy, (a.variant, a.seed), a.preset, "perturbation")
     meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"],
             "variant": a.variant, "seed": a.seed, "robot": a.robot}
-    rz = RandomizationConfig.off() if a.robot == "nominal" else RandomizationConfig()
-    env = HopperEnv(EnvConfig(episode_length_s=a.seconds + 1.0, randomization=rz, push=PushConfig(
-        random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))))
+    env = HopperEnv(with_robot(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
+        random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))), a.robot))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
     evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True), in_axes=(None, None, None, None, None, 0)))
