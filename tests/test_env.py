@@ -177,8 +177,10 @@ def test_sampled_friction_is_the_contact_friction():
     from mujoco import mjx
 
     e = HopperEnv(EnvConfig(randomization=dataclasses.replace(RandomizationConfig.off(), friction=(0.3, 0.6))))
+    reset = jax.jit(e.reset)  # jitted: op-by-op MJX on this CPU took a minute
+    forward = jax.jit(lambda params, d: mjx.forward(e.episode_model(params), d))
     for seed in (0, 1):
-        s = e.reset(jax.random.PRNGKey(seed))
+        s = reset(jax.random.PRNGKey(seed))
         fr = float(s.params.friction_value)
         assert 0.3 <= fr <= 0.6
         m = e.mj_model.__copy__()
@@ -189,7 +191,7 @@ def test_sampled_friction_is_the_contact_friction():
         mujoco.mj_forward(m, d)
         assert d.ncon >= 1
         np.testing.assert_allclose(d.contact.friction[:d.ncon, 0], fr, rtol=1e-6)
-        dx = mjx.forward(e.episode_model(s.params), mjx.put_data(m, d))
+        dx = forward(s.params, mjx.put_data(m, d))
         active = np.asarray(dx._impl.contact.dist if hasattr(dx, "_impl") else dx.contact.dist) < 0
         mu = np.asarray(dx._impl.contact.friction if hasattr(dx, "_impl") else dx.contact.friction)[:, 0]
         assert active.any()

@@ -243,14 +243,17 @@ def test_gpu_trained_policy_outlives_the_nominal_hold():
     _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
     assert info["iteration"] == 850
     env = HopperEnv(EnvConfig(episode_length_s=7.0, push=PushConfig(random_interval_s=0.0)))
-    hold = lambda params, stats, variant, obs: (jnp.zeros(3), jnp.zeros(3), jnp.zeros(()))  # noqa: E731
+
+    def scaled(params_and_gain, stats, variant, obs):  # the policy's action times a traced gain: 0 is the hold
+        params, gain = params_and_gain
+        action, velocity, contact = info["policy"](params, stats, variant, obs)
+        return gain * action, velocity, contact
+
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     cmd, per = jnp.tile(jnp.array([0.2, 0.0]), (2, 1)), jnp.full((2,), 0.4)
-    out = {}
-    for name, pol in (("policy", info["policy"]), ("hold", hold)):
-        ev = make_evaluator(env, pol, 300)
-        f = jax.jit(jax.vmap(ev, in_axes=(None, None, None, 0, 0, 0)))
-        out[name] = np.asarray(f(info["params"], info["obs_stats"], info["variant"], cmd, per, keys)["survival_time_s"])
+    f = jax.jit(jax.vmap(make_evaluator(env, scaled, 300), in_axes=(None, None, None, 0, 0, 0)))  # one compile
+    out = {name: np.asarray(f((info["params"], jnp.float32(gain)), info["obs_stats"], info["variant"], cmd, per, keys)
+                            ["survival_time_s"]) for name, gain in (("policy", 1.0), ("hold", 0.0))}
     assert np.all(out["policy"] >= 6.0 - 1e-6), out
     assert np.all(out["hold"] < 6.0), out
 
