@@ -51,6 +51,14 @@
 #   --env rewards.weights.tracking_mean_lin_vel=6.0" ABL_CHUNKS="--chunks 100" bash scripts/gpu_study.sh ablation 575
 # (runs/est_b_policies.npz = docs/policies/ablation_lock_vmean_est_cpu1024_estimation_only_seed0.npz). Since that
 # session the evaluation runs on both robots (--eval-robot both): keep EVAL_RESERVE about twice what it was.
+# Fifteenth session (2026-12-17): the preset from scratch ran to 650 of its 800 iterations in two calls (the first
+# with TRAIN_ONLY=1 ... 575, the second EVAL_RESERVE=110 ABL_ARGS="" ABL_CHUNKS="" ... 560; docs/results.md). Its 15
+# policies are in git (docs/policies/ablation_paper650_gpu_15runs.npz, 26 MB), so the preset's last three chunks are one
+# call (~330 s: chunks 14..16 from that file, then both robots' evaluation): /tmp/slim.sh-style docs/ out of the tree
+# (see above), carry [".whl", "docs/policies/ablation_paper650_gpu_15runs.npz"] (~64 MB), and
+#   EVAL_RESERVE=110 ABL_ARGS="--init-from docs/policies/ablation_paper650_gpu_15runs.npz" ABL_CHUNKS="" bash scripts/gpu_study.sh ablation 560
+# (checked on the CPU: "iteration 650, i.e. from chunk 14 ... stage 2/2: chunks 14..16"; fresh Adam and the learning
+# rate restarted at its floor, so not bit-identical to an uninterrupted run).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
