@@ -59,6 +59,11 @@
 #   EVAL_RESERVE=110 ABL_ARGS="--init-from docs/policies/ablation_paper650_gpu_15runs.npz" ABL_CHUNKS="" bash scripts/gpu_study.sh ablation 560
 # (checked on the CPU: "iteration 650, i.e. from chunk 14 ... stage 2/2: chunks 14..16"; fresh Adam and the learning
 # rate restarted at its floor, so not bit-identical to an uninterrupted run).
+# Sixteenth session (2026-12-17): no machine came for that command in 14 calls (13 failed starts, 1 refusal), so it
+# is still the next GPU step (the carry was accepted). With time left on the warm machine after it: keep its result
+# (mv runs/ablation_paper runs/ablation_paper800) and continue the proposed variant past the preset's budget,
+#   ABL_ARGS="--variants proposed --init-from runs/ablation_paper800/policies.npz --single-stage --env rewards.weights.tracking_lin_vel=6.0" ABL_CHUNKS="--chunks 28" PLOT_SEEDS=5
+# (checked on the CPU: it loads the 5 proposed runs of the 15-run file by name), to see whether 1,400 iterations lock its hop.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
