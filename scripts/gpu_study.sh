@@ -54,8 +54,8 @@
 # Fifteenth session (2026-12-17): the preset from scratch ran to 650 of its 800 iterations in two calls (the first
 # with TRAIN_ONLY=1 ... 575, the second EVAL_RESERVE=110 ABL_ARGS="" ABL_CHUNKS="" ... 560; docs/results.md). Its 15
 # policies are in git (docs/policies/ablation_paper650_gpu_15runs.npz, 26 MB), so the preset's last three chunks are one
-# call (~330 s: chunks 14..16 from that file, then both robots' evaluation): /tmp/slim.sh-style docs/ out of the tree
-# (see above), carry [".whl", "docs/policies/ablation_paper650_gpu_15runs.npz"] (~64 MB), and
+# call (~330 s: chunks 14..16 from that file, then both robots' evaluation): docs/ out of the tree with the two git
+# commands above, carry [".whl", "docs/policies/ablation_paper650_gpu_15runs.npz"] (~64 MB), and
 #   EVAL_RESERVE=110 ABL_ARGS="--init-from docs/policies/ablation_paper650_gpu_15runs.npz" ABL_CHUNKS="" bash scripts/gpu_study.sh ablation 560
 # (checked on the CPU: "iteration 650, i.e. from chunk 14 ... stage 2/2: chunks 14..16"; fresh Adam and the learning
 # rate restarted at its floor, so not bit-identical to an uninterrupted run).
@@ -64,6 +64,10 @@
 # (mv runs/ablation_paper runs/ablation_paper800) and continue the proposed variant past the preset's budget,
 #   ABL_ARGS="--variants proposed --init-from runs/ablation_paper800/policies.npz --single-stage --env rewards.weights.tracking_lin_vel=6.0" ABL_CHUNKS="--chunks 28" PLOT_SEEDS=5
 # (checked on the CPU: it loads the 5 proposed runs of the 15-run file by name), to see whether 1,400 iterations lock its hop.
+# The CPU probes of that session (docs/results.md) suggest the budget alone may not: there, 300 it. at the base tracking
+# weight left the hop the same at every T, while --env rewards.weights.off_schedule_contact=-2.0 (keeping the preset's
+# stage) locked it in 150 it. at a higher speed error. That continuation is the same ABL_ARGS with that --env in place of
+# --single-stage and the tracking --env.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
