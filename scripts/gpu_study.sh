@@ -66,7 +66,8 @@
 # (checked on the CPU: it loads the 5 proposed runs of the 15-run file by name), to see whether 1,400 iterations lock its hop.
 # The CPU probes of that session (docs/results.md) suggest the budget alone may not: there, 300 it. at the base tracking
 # weight left the hop the same at every T, while --env rewards.weights.off_schedule_contact=-2.0 (keeping the preset's
-# stage) locked it in 150 it. at a higher speed error. That continuation is the same ABL_ARGS with that --env in place of
+# stage) locked it in 150 it. at a higher speed error. That continuation is the same ABL_ARGS with that --env and
+# --env-from 16:rewards.weights.tracking_lin_vel=6.0 (the tracking stage from the start, as in the probe) in place of
 # --single-stage and the tracking --env.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
