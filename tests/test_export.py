@@ -291,14 +291,37 @@ def test_evaluator_speed_errors_match_the_trace():
     assert per < inst  # averaging over a cycle removes the within-hop swing
 
 
-@pytest.mark.parametrize("name, iteration, variant", [
+# The policy files that docs/results.md cites: (file in docs/policies, PPO iteration, variant of run 0 to check)
+# as the docs give them. test_docs_policies_are_all_listed keeps this list complete.
+DOCS_POLICIES = [
     ("ablation_gpu_proposed_seed0.npz", 850, "proposed"), ("ablation_gpu_pf_proposed_seed0.npz", 400, "proposed"),
     ("ablation_gpu_w3_proposed_seed0.npz", 400, "proposed"), ("joint_target_gpu.npz", 1700, "proposed"),
     ("parallel_sim_gpu.npz", 750, "proposed"), ("ablation_gpu_osc_ft_proposed_seed0.npz", 1650, "proposed"),
     ("ablation_gpu_osc_ft_estimation_only_seed0.npz", 1650, "estimation_only"),
     ("ablation_paper400_proposed_seed0.npz", 400, "proposed"), ("ablation_paper800_cpu1024_proposed_seed0.npz", 800, "proposed"),
     ("ablation_vmean_cpu1024_proposed_seed0.npz", 1200, "proposed"),
-    ("ablation_vmean_cvm_cpu1024_proposed_seed0.npz", 1400, "proposed")])
+    ("ablation_vmean_cvm_cpu1024_proposed_seed0.npz", 1400, "proposed"),
+    ("ablation_lock_vmean_est_cpu1024_estimation_only_seed0.npz", 2050, "estimation_only"),
+    ("ablation_paper650_gpu_15runs.npz", 650, "latent_only"),  # all 15 runs; one of the other variants is checked
+    ("ablation_paper650_gpu_proposed_seed0.npz", 650, "proposed"),
+    ("ablation_paper650_gpu_estimation_only_seed0.npz", 650, "estimation_only"),
+    ("ablation_paper800_osc2_cpu1024_proposed_seed0.npz", 800, "proposed"),
+]
+
+
+def test_docs_policies_are_all_listed():
+    """Every docs/policies file that docs/results.md names is in DOCS_POLICIES (and so loaded by
+    the test below), and every listed file is named there."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
+    cited = set(re.findall(r"([A-Za-z0-9_]+\.npz)", text)) & {p.name for p in (Path(__file__).resolve().parents[1] / "docs" / "policies").glob("*.npz")}
+    listed = {name for name, _, _ in DOCS_POLICIES}
+    assert cited == listed, (sorted(cited - listed), sorted(listed - cited))
+
+
+@pytest.mark.parametrize("name, iteration, variant", DOCS_POLICIES)
 def test_docs_policies_load(name, iteration, variant):
     """Every policy file that docs/results.md cites loads as the paper preset's networks, holds the
     mask of the variant the docs name and the PPO iteration they give."""
