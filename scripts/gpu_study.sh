@@ -69,7 +69,7 @@
 # stage) locked it in 150 it. at a higher speed error. That continuation is the same ABL_ARGS with that --env and
 # --env-from 16:rewards.weights.tracking_lin_vel=6.0 (the tracking stage from the start, as in the probe) in place of
 # --single-stage and the tracking --env.
-# Seventeenth session (2026-12-17): again no machine in 13 calls; the finish above is still the next GPU step. A CPU
+# Seventeenth session (2026-12-17): again no machine in 15 calls; the finish above is still the next GPU step. A CPU
 # probe of that session (docs/results.md) from the locked policy docs/policies/ablation_paper1050_osc2_vmean_cpu1024_proposed_seed0.npz
 # kept the hop within 0.5 % of T but levelled off at 0.15 m/s randomized / 0.09-0.12 nominal in 500 it.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
