@@ -2,6 +2,7 @@
 per-step latency fits the 50 Hz loop; load_policy restores a run from a sweep checkpoint."""
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +26,8 @@ pytest.importorskip("onnxruntime")
 
 TOL = 1e-5  # max abs difference allowed between the exported paths and JAX (float32)
 OBS, PRIV, H, ACT = HopperEnv.observation_size, HopperEnv.privileged_size, EnvConfig().history_len, HopperEnv.action_size
+
+REPO = Path(__file__).resolve().parents[1]  # the repository root: omega/, docs/
 
 
 def hopper_policy_pieces(seed=0, actor_gain=1.0):
@@ -193,11 +196,10 @@ def test_robot_side_modules_run_without_jax(tmp_path, pieces):
     Loaded by file path: the omega.deploy package itself is not what runs on the robot."""
     import subprocess
     import sys
-    from pathlib import Path
 
     cfg, nets, params, stats = pieces[1.0]
     export_policy(tmp_path, params, stats, variant_array("proposed"))
-    deploy = Path(__file__).resolve().parents[1] / "omega" / "deploy"
+    deploy = REPO / "omega" / "deploy"
     script = f"""
 import importlib.util, sys
 import numpy as np
@@ -229,8 +231,6 @@ def test_gpu_trained_policy_outlives_the_nominal_hold():
     2026-12-14) loads through omega.api.load_policy and, in the training simulation on flat
     ground, stays up for 6 s in both episodes, where holding the nominal pose (raw action 0)
     tips over within 6 s. Guards the policy file format and the env the policy was trained in."""
-    from pathlib import Path
-
     import jax
     import jax.numpy as jnp
 
@@ -239,7 +239,7 @@ def test_gpu_trained_policy_outlives_the_nominal_hold():
     from omega.physics.config import EnvConfig, PushConfig
     from omega.physics.env import HopperEnv
 
-    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
+    path = REPO / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
     _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
     assert info["iteration"] == 850
     env = HopperEnv(EnvConfig(episode_length_s=7.0, push=PushConfig(random_interval_s=0.0)))
@@ -263,8 +263,6 @@ def test_evaluator_speed_errors_match_the_trace():
     episode (GPU-trained policy, 0.2 m/s, T = 0.38 s = 19 control steps, 300 steps): the
     instantaneous error over the steps alive, and the error of each whole one-period window's
     mean velocity (15 windows; the last 15 steps are no whole window)."""
-    from pathlib import Path
-
     import jax
     import jax.numpy as jnp
 
@@ -273,7 +271,7 @@ def test_evaluator_speed_errors_match_the_trace():
     from omega.physics.config import EnvConfig, PushConfig
     from omega.physics.env import HopperEnv
 
-    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
+    path = REPO / "docs" / "policies" / "ablation_gpu_proposed_seed0.npz"
     _, info = load_policy(str(path), run=("proposed", 0), preset="paper")
     env = HopperEnv(EnvConfig(episode_length_s=7.0, push=PushConfig(random_interval_s=0.0)))
     cmd = np.array([0.2, 0.0])
@@ -314,10 +312,8 @@ def test_docs_policies_are_all_listed():
     """Every docs/policies file that docs/results.md names is in DOCS_POLICIES (and so loaded by
     the test below), and every listed file is named there."""
     import re
-    from pathlib import Path
-
-    text = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
-    cited = set(re.findall(r"([A-Za-z0-9_]+\.npz)", text)) & {p.name for p in (Path(__file__).resolve().parents[1] / "docs" / "policies").glob("*.npz")}
+    text = (REPO / "docs" / "results.md").read_text()
+    cited = set(re.findall(r"([A-Za-z0-9_]+\.npz)", text)) & {p.name for p in (REPO / "docs" / "policies").glob("*.npz")}
     listed = {name for name, _, _ in DOCS_POLICIES}
     assert cited == listed, (sorted(cited - listed), sorted(listed - cited))
 
@@ -326,12 +322,10 @@ def test_docs_policies_are_all_listed():
 def test_docs_policies_load(name, iteration, variant):
     """Every policy file that docs/results.md cites loads as the paper preset's networks, holds the
     mask of the variant the docs name and the PPO iteration they give."""
-    from pathlib import Path
-
     from omega.agents.variants import VARIANTS
     from omega.api import load_policy
 
-    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / name
+    path = REPO / "docs" / "policies" / name
     _, info = load_policy(str(path), run=(variant, 0), preset="paper")
     assert info["iteration"] == iteration
     np.testing.assert_array_equal(np.asarray(info["variant"]), VARIANTS[variant])
