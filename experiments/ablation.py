@@ -397,6 +397,7 @@ def main(argv=None):
              + (f" Continued (--init-from) from {a.init_from}: the env-step count and the wall time are this "
                 "batch's and this folder's; the saved policy's own training is not in them." if a.init_from else "")
              + (f" Training env: --env {a.env}" if a.env else "")
+             + (f" Training config: --train {a.train}" if a.train else "")
              + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from)]
     for robot, (_, _, summary, ranking) in tables.items():
         lines += ["", f"## {ROBOT_TITLE[robot]}", "",

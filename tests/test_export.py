@@ -305,6 +305,7 @@ DOCS_POLICIES = [
     ("ablation_paper650_gpu_estimation_only_seed0.npz", 650, "estimation_only"),
     ("ablation_paper800_osc2_cpu1024_proposed_seed0.npz", 800, "proposed"),
     ("ablation_paper1050_osc2_vmean_cpu1024_proposed_seed0.npz", 1050, "proposed"),
+    ("ablation_paper1300_osc2_vmean_fine_cpu1024_proposed_seed0.npz", 1300, "proposed"),
 ]
 
 
