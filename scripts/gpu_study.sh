@@ -72,6 +72,13 @@
 # Seventeenth session (2026-12-17): again no machine in 15 calls; the finish above is still the next GPU step. A CPU
 # probe of that session (docs/results.md) from the locked policy docs/policies/ablation_paper1050_osc2_vmean_cpu1024_proposed_seed0.npz
 # kept the hop within 0.5 % of T but levelled off at 0.15 m/s randomized / 0.09-0.12 nominal in 500 it.
+# Eighteenth session (2026-12-17): no machine in 20 calls; the finish above is still the next GPU step. Its CPU probe
+# continued that 1,050-it. policy with smaller PPO steps (--train ppo.desired_kl=0.005 --train ppo.max_lr=1e-3
+# --train ppo.entropy_coef=0.003, same --env) and reached 0.051 m/s nominal / 0.131 randomized on the clock at 1,300 it.
+# (0.061-0.070 nominal at the later checkpoints). The 5-seed GPU test of that recipe, after the finish, on the warm machine:
+# the proposed runs from runs/ablation_paper800 with, in order, --env rewards.weights.off_schedule_contact=-2.0 (150 it.),
+# then + --widen-critic --env critic_vel_mean=True and the two tracking weights 6.0 (250 it., --single-stage), then + the
+# three --train settings above (250 it.); each stage is one call of ABL_ARGS="--variants proposed --init-from ..." PLOT_SEEDS=5.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
