@@ -78,7 +78,7 @@
 # (0.061-0.070 nominal at the later checkpoints). The 5-seed GPU test of that recipe, after the finish, on the warm machine:
 # the proposed runs from runs/ablation_paper800 with, in order, --env rewards.weights.off_schedule_contact=-2.0 (150 it.),
 # then + --widen-critic --env critic_vel_mean=True and the two tracking weights 6.0 (250 it., --single-stage), then + the
-# three --train settings above (250 it.); each stage is one call of ABL_ARGS="--variants proposed --init-from ..." PLOT_SEEDS=5.
+# three --train settings above (250 it.; without --widen-critic, the saved critic is wide already); each stage is one call of ABL_ARGS="--variants proposed --init-from ..." PLOT_SEEDS=5.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
