@@ -306,6 +306,7 @@ DOCS_POLICIES = [
     ("ablation_paper800_osc2_cpu1024_proposed_seed0.npz", 800, "proposed"),
     ("ablation_paper1050_osc2_vmean_cpu1024_proposed_seed0.npz", 1050, "proposed"),
     ("ablation_paper1300_osc2_vmean_fine_cpu1024_proposed_seed0.npz", 1300, "proposed"),
+    ("ablation_paper1300_osc2_vmean_fine_cpu1024_proposed_seed1.npz", 1300, "proposed"),
 ]
 
 
