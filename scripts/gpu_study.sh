@@ -82,6 +82,9 @@
 # Nineteenth session (2026-12-17): no machine in the session's calls; the finish above is still the next GPU step. Its CPU
 # probe ran those three stages on seed 1 (docs/results.md, fifth probe): the hop locked again (within 0.5 % of T) and the
 # randomized error fell (0.156 -> 0.140), but the nominal error rose (0.079 -> 0.093), so the 5-seed test is what says more.
+# Twentieth session (2026-12-18): no machine in the session's calls; the finish above is still the next GPU step. Its CPU
+# probe merged the three stages into one (all settings from 650 it., docs/results.md, sixth probe): locked in 500 it. on
+# seeds 0 and 1, but 0.070 / 0.103 nominal, so the 5-seed test keeps the three stages.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
