@@ -79,12 +79,9 @@
 # the proposed runs from runs/ablation_paper800 with, in order, --env rewards.weights.off_schedule_contact=-2.0 (150 it.),
 # then + --widen-critic --env critic_vel_mean=True and the two tracking weights 6.0 (250 it., --single-stage), then + the
 # three --train settings above (250 it.; without --widen-critic, the saved critic is wide already); each stage is one call of ABL_ARGS="--variants proposed --init-from ..." PLOT_SEEDS=5.
-# Nineteenth session (2026-12-17): no machine in the session's calls; the finish above is still the next GPU step. Its CPU
-# probe ran those three stages on seed 1 (docs/results.md, fifth probe): the hop locked again (within 0.5 % of T) and the
-# randomized error fell (0.156 -> 0.140), but the nominal error rose (0.079 -> 0.093), so the 5-seed test is what says more.
-# Twentieth session (2026-12-18): no machine in the session's calls; the finish above is still the next GPU step. Its CPU
-# probe merged the three stages into one (all settings from 650 it., docs/results.md, sixth probe): locked in 500 it. on
-# seeds 0 and 1, but 0.070 / 0.103 nominal, so the 5-seed test keeps the three stages.
+# Nineteenth and twentieth sessions (2026-12-17/18): no machine came; the finish above is still the next GPU step. Their CPU
+# probes (docs/results.md, fifth and sixth): the three stages on seed 1 lock the hop again (within 0.5 % of T) at 0.093 m/s
+# nominal; merged into one stage they lock it on seeds 0 and 1 but at 0.070 / 0.103, so the 5-seed test keeps three stages.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
