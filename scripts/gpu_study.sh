@@ -89,7 +89,10 @@
 #   EVAL_RESERVE=60 bash scripts/gpu_study.sh recipe 570
 # and the same again on the warm machine if the deadline cut it (checked on the CPU with RECIPE_ARGS="--seeds 1 --envs 16
 # --eval-robot nominal": the three stages from iteration 650 to 800, 1,050 and 1,300, then the evaluation; a second call skips
-# the stages already done). Order on a machine: the finish first (~330 s), then the recipe.
+# the stages already done). Order on a machine: the finish first (~330 s), then the recipe. Third, a question that only the
+# GPU can answer (the CPU at 1,024 envs learns per env step, ~3,200 iterations for the preset's 800; docs/results.md, the
+# seventh probe): the preset from scratch with the off-schedule penalty -2.0 from the start, in two calls as in the fifteenth
+# session with ABL_ARGS="--env rewards.weights.off_schedule_contact=-2.0" (~20 min of device time; mv runs/ablation_paper first).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
