@@ -132,8 +132,9 @@ case "$PHASE" in
     # A stage whose folder already holds its last chunk is skipped and one cut by the deadline resumes its folder, so the
     # same call again on a warm machine (ignored paths stay) goes on where this one stopped. Estimate for one H100
     # (not measured): 13 chunks of 5 x 4,096 envs at ~1 M env steps/s, ~25 s each, + 3 compiles: ~8 min.
-    # RECIPE_ARGS adds arguments to every stage (a CPU check: RECIPE_ARGS="--seeds 1 --envs 16").
+    # RECIPE_ARGS adds arguments to every stage (a CPU check: RECIPE_ARGS="--seeds 1 --envs 16 --eval-robot nominal").
     FROM=${RECIPE_FROM:-docs/policies/ablation_paper650_gpu_15runs.npz}
+    CHUNK_IT=50  # PPO iterations per chunk of the paper preset (experiments.common PRESETS["paper"])
     OSC="--env rewards.weights.off_schedule_contact=-2.0"
     VM="--env critic_vel_mean=True --env rewards.weights.tracking_lin_vel=6.0 --env rewards.weights.tracking_mean_lin_vel=6.0"
     FINE="--train ppo.desired_kl=0.005 --train ppo.max_lr=1e-3 --train ppo.entropy_coef=0.003"
@@ -143,14 +144,14 @@ L = [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.is_fil
     }
     stage() {  # OUT INIT LAST_CHUNK ARGS...: train (or resume) OUT to LAST_CHUNK x 50 iterations within the deadline
       local out=$1 init=$2 last=$3; shift 3
-      if [ "$(done_to "$out")" -ge $(( last * 50 )) ]; then log "recipe: $out is at chunk $last already"; return 0; fi
+      if [ "$(done_to "$out")" -ge $(( last * CHUNK_IT )) ]; then log "recipe: $out is at chunk $last already"; return 0; fi
       [ -f "$init" ] || { log "recipe: $init missing (the stage before did not end), stopping"; return 1; }
-      local min=$(python -c "print(($(left) - ${EVAL_RESERVE:-60}) / 60)")
-      python -c "import sys; sys.exit(float('$min') < 1.0)" || { log "recipe: $min min left, stopping before $out"; return 1; }
+      local min=$(python -c "m = ($(left) - ${EVAL_RESERVE:-60}) / 60; print(f'{m:.2f}' if m >= 1 else '')")  # empty: < 1 min
+      [ -n "$min" ] || { log "recipe: less than a minute left, stopping before $out"; return 1; }
       log "recipe: $out from $init to chunk $last for $min min"
       python -m experiments.ablation --preset paper --variants proposed ${RECIPE_ARGS:-} --init-from "$init" --chunks "$last" \
         "$@" --out "$out" --train-minutes "$min" 2>&1 | quiet | tee -a "$out.log"
-      [ "$(done_to "$out")" -ge $(( last * 50 )) ] || { log "recipe: $out stopped at iteration $(done_to "$out") (deadline)"; return 1; }
+      [ "$(done_to "$out")" -ge $(( last * CHUNK_IT )) ] || { log "recipe: $out stopped at iteration $(done_to "$out") (deadline)"; return 1; }
     }
     stage runs/recipe_1 "$FROM" 16 $OSC --train-only &&
       stage runs/recipe_2 runs/recipe_1/policies.npz 21 $OSC $VM --widen-critic --single-stage --train-only &&
