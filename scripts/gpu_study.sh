@@ -134,7 +134,7 @@ case "$PHASE" in
     # (not measured): 13 chunks of 5 x 4,096 envs at ~1 M env steps/s, ~25 s each, + 3 compiles: ~8 min.
     # RECIPE_ARGS adds arguments to every stage (a CPU check: RECIPE_ARGS="--seeds 1 --envs 16 --eval-robot nominal").
     FROM=${RECIPE_FROM:-docs/policies/ablation_paper650_gpu_15runs.npz}
-    CHUNK_IT=50  # PPO iterations per chunk of the paper preset (experiments.common PRESETS["paper"])
+    CHUNK_IT=$(python -c "from experiments.common import PRESETS; print(PRESETS['paper']['iterations_per_chunk'])" | tail -n 1)  # read, not copied; tail: the import prints warp notes
     OSC="--env rewards.weights.off_schedule_contact=-2.0"
     VM="--env critic_vel_mean=True --env rewards.weights.tracking_lin_vel=6.0 --env rewards.weights.tracking_mean_lin_vel=6.0"
     FINE="--train ppo.desired_kl=0.005 --train ppo.max_lr=1e-3 --train ppo.entropy_coef=0.003"
