@@ -83,6 +83,11 @@ class PPOConfig:
       num_minibatches: minibatches per epoch (num_envs * num_steps must be divisible).
       normalize_advantages: normalise advantages to zero mean / unit std over the batch.
       adam_eps: Adam ε.
+      symmetry_coef: weight of the fore-aft symmetry loss (chosen; 0 = off, the paper has none):
+        the mean squared difference between the actor's mean on the mirrored inputs and the
+        mirrored mean, Yu et al. 2018 ("Learning symmetric and low-energy locomotion") and
+        Mittal et al. 2024 (symmetry loss for legged robots). Needs an env with a ``mirror``
+        (omega.physics.mirror); see omega.agents.losses.symmetry_loss.
     """
 
     gamma: float = 0.99
@@ -103,6 +108,7 @@ class PPOConfig:
     num_minibatches: int = 4
     normalize_advantages: bool = True
     adam_eps: float = 1e-8
+    symmetry_coef: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,6 +205,8 @@ class TrainConfig:
             raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {self.reset_mode!r}")
         if self.ppo.lr_schedule not in ("fixed", "adaptive"):
             raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
+        if not self.ppo.symmetry_coef >= 0.0:
+            raise ValueError(f"ppo.symmetry_coef must be >= 0, got {self.ppo.symmetry_coef!r}")
         w = self.ppo.lr_warmup_steps
         if isinstance(w, bool) or not isinstance(w, int) or w < 0:
             raise ValueError(f"ppo.lr_warmup_steps must be an int >= 0, got {w!r}")

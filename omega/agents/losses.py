@@ -10,7 +10,7 @@ get exactly zero gradient; their unweighted values are still reported in the aux
 
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Any, Dict, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -115,14 +115,53 @@ def estimator_loss(nets: Networks, params: Params, history: jax.Array, next_stat
                   "reconstruction": jnp.where(on_l, recon_mse, 0.0), "kl_latent": kl}
 
 
+class MirrorInputs(NamedTuple):
+    """What :func:`symmetry_loss` needs: the env's mirror (omega.physics.mirror.Mirror) and the
+    statistics that normalised the batch's o_t (mean, std: (obs,)), since the mirror acts on raw values."""
+
+    mirror: Any
+    obs_mean: jax.Array
+    obs_std: jax.Array
+
+
+def symmetry_loss(nets: Networks, params: Params, batch: Batch, variant: jax.Array,
+                  sym: MirrorInputs) -> jax.Array:
+    """Mean over valid samples of |π̄(M_o o) − M_a π̄(o)|² / A, the actor mean's departure from
+    fore-aft equivariance (Yu et al. 2018; Mittal et al. 2024).
+
+    Both sides use the current encoder: on the history h for o and on the mirrored history M_o h
+    for M_o o (its latent has no known mirror, so the mirrored robot's encoder output is what it
+    would see), with the encoder's gradient stopped as in the actor's PPO loss. The mirror acts on
+    raw observations: normalised values are un-normalised, mirrored and normalised again with the
+    same statistics. Gradients reach the actor through both sides.
+    """
+    tr = batch.transition
+    m = sym.mirror
+
+    def flip(x):
+        return (m.observation(x * sym.obs_std + sym.obs_mean) - sym.obs_mean) / sym.obs_std
+
+    def actor_mean(history, state):
+        enc = nets.encoder.apply(params["encoder"], history)
+        x = actor_input(enc.latent_mean, enc.velocity, state, variant, stop_encoder_grad=True)
+        return nets.actor.apply(params["actor"], x)[0]
+
+    mean = actor_mean(tr.history, tr.state)
+    mean_m = actor_mean(flip(tr.history), flip(tr.state))
+    return masked_mean(jnp.mean((mean_m - m.action(mean)) ** 2, axis=-1), tr.valid)
+
+
 def total_loss(params: Params, nets: Networks, batch: Batch, variant: jax.Array,
                ppo_cfg: PPOConfig, est_cfg: EstimatorConfig,
-               key: jax.Array) -> Tuple[jax.Array, Aux]:
+               key: jax.Array, sym: Optional[MirrorInputs] = None) -> Tuple[jax.Array, Aux]:
     """PPO loss + estimator loss (the two touch disjoint parameters unless
-    ``est_cfg.actor_grad_to_encoder``). Returns (loss, aux with both losses' terms)."""
+    ``est_cfg.actor_grad_to_encoder``), + ``ppo_cfg.symmetry_coef`` × :func:`symmetry_loss` where
+    ``sym`` is given. Returns (loss, aux with every term; 'symmetry' is 0 without ``sym``)."""
     l_ppo, aux_ppo = ppo_loss(nets, params, batch, variant, ppo_cfg, est_cfg.actor_grad_to_encoder)
     tr = batch.transition
     l_est, aux_est = estimator_loss(nets, params, tr.history, tr.next_state, tr.estimator_target,
                                     tr.valid, variant, est_cfg, key)
-    aux = {**aux_ppo, **aux_est, "ppo": l_ppo, "estimator": l_est}
+    l_sym = jnp.zeros(()) if sym is None else symmetry_loss(nets, params, batch, variant, sym)
+    l_ppo = l_ppo + ppo_cfg.symmetry_coef * l_sym
+    aux = {**aux_ppo, **aux_est, "ppo": l_ppo, "estimator": l_est, "symmetry": l_sym}
     return l_ppo + l_est, aux

@@ -96,7 +96,8 @@ def format_progress(chunk: int, num_chunks: int, summary: Dict[str, float], step
             f"survival {s['survival_rate']:.2f} | reward {s['mean_reward']:.4f} | "
             f"pol {s['loss/policy']:.4f} val {s['loss/value']:.4f} ent {s['loss/entropy']:.3f} "
             f"vel {s['loss/velocity']:.4f} con {s['loss/contact']:.4f} "
-            f"rec {s['loss/reconstruction']:.4f} kl_z {s['loss/kl_latent']:.3f} | "
+            f"rec {s['loss/reconstruction']:.4f} kl_z {s['loss/kl_latent']:.3f} "
+            + (f"sym {s['loss/symmetry']:.4f} " if s.get('loss/symmetry', 0.0) else "") + "| "
             f"kl {s['approx_kl']:.4f} lr {s['learning_rate']:.2e} | "
             f"nonfinite {int(s['nonfinite_count'])}")
 

@@ -24,7 +24,7 @@ from flax import struct
 
 from omega.agents.config import TrainConfig
 from omega.agents.gae import compute_gae
-from omega.agents.losses import masked_mean, total_loss
+from omega.agents.losses import MirrorInputs, masked_mean, total_loss
 from omega.agents.networks import Networks, init_params, make_networks
 from omega.agents.normalization import ObsStats, init_obs_stats, update_obs_stats
 from omega.agents.rollout import EpisodeTracker, make_rollout
@@ -129,6 +129,11 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
     N, T = config.num_envs, config.num_steps
     B, M = config.batch_size, ppo.num_minibatches
     grad_fn = jax.value_and_grad(total_loss, has_aux=True)
+    mirror = getattr(env, "mirror", None)
+    if ppo.symmetry_coef > 0 and mirror is None:
+        raise ValueError(f"ppo.symmetry_coef = {ppo.symmetry_coef} needs an env with a `mirror` "
+                         f"(omega.physics.mirror); {type(env).__name__} has none")
+    use_sym = ppo.symmetry_coef > 0
 
     def init(key: jax.Array, variant) -> TrainState:
         key = _raw_key(key)
@@ -149,9 +154,10 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
         return jax.tree_util.tree_map(_strong, state)
 
     def sgd_step(carry, xs):
-        params, p_opt, e_opt, lr, variant = carry
+        params, p_opt, e_opt, lr, variant, norm = carry
         batch, key = xs
-        (loss, aux), grads = grad_fn(params, nets, batch, variant, ppo, est, key)
+        sym = MirrorInputs(mirror, *norm) if use_sym else None
+        (loss, aux), grads = grad_fn(params, nets, batch, variant, ppo, est, key, sym)
         if ppo.lr_schedule == "adaptive":
             warm = optax.tree_utils.tree_get(p_opt, "count") >= ppo.lr_warmup_steps
             lr = adapt_learning_rate(lr, aux["kl"], ppo.desired_kl, ppo.lr_factor,
@@ -164,7 +170,7 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
         params = {**optax.apply_updates(_subtree(params, POLICY_KEYS), p_upd),
                   **optax.apply_updates(_subtree(params, ESTIMATOR_KEYS), e_upd)}
         aux = {**aux, "total": loss, "grad_norm": _global_norm(grads), "learning_rate": lr}
-        return (params, p_opt, e_opt, lr, variant), aux
+        return (params, p_opt, e_opt, lr, variant, norm), aux
 
     def iteration(state: TrainState, _) -> Tuple[TrainState, Metrics]:
         rng, k_roll, k_sgd = jax.random.split(state.rng, 3)
@@ -188,9 +194,12 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
             mbs = constrain(mbs, 1)
             return jax.lax.scan(sgd_step, carry, (mbs, jax.random.split(k_mb, M)))
 
+        # the statistics that normalised this rollout (the symmetry loss un-normalises with them)
+        norm = ((state.obs_stats.mean["state"], state.obs_stats.std["state"]) if config.normalize_observations
+                else (jnp.zeros(env.observation_size), jnp.ones(env.observation_size)))
         carry = (state.params, state.policy_opt_state, state.estimator_opt_state,
-                 state.learning_rate, state.variant)
-        (params, p_opt, e_opt, lr, _), aux = jax.lax.scan(
+                 state.learning_rate, state.variant, norm)
+        (params, p_opt, e_opt, lr, _, _), aux = jax.lax.scan(
             epoch, carry, jax.random.split(k_sgd, ppo.num_epochs))
 
         obs_stats = state.obs_stats
@@ -217,7 +226,7 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
             "loss/value": losses["value"], "loss/entropy": losses["entropy"],
             "loss/velocity": losses["velocity"], "loss/contact": losses["contact"],
             "loss/reconstruction": losses["reconstruction"], "loss/kl_latent": losses["kl_latent"],
-            "loss/estimator": losses["estimator"],
+            "loss/estimator": losses["estimator"], "loss/symmetry": losses["symmetry"],
             "approx_kl": losses["kl"], "clip_fraction": losses["clip_fraction"],
             "grad_norm": losses["grad_norm"], "learning_rate": lr,
             "action_std": jnp.mean(jnp.exp(params["actor"]["params"]["log_std"])),

@@ -37,6 +37,7 @@ from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
 from omega.physics import robot as rb
 from omega.physics.config import EVENT_TERMS, EnvConfig, validate
+from omega.physics.mirror import hopper_mirror
 from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
 
@@ -156,6 +157,7 @@ class HopperEnv:
             t = DEFAULT_TEMPLATE
             self.serial_low = jnp.array([t.roll_range[0], t.pitch_range[0], t.length_range[0]])
             self.serial_high = jnp.array([t.roll_range[1], t.pitch_range[1], t.length_range[1]])
+        self.mirror = hopper_mirror(serial_targets=self.serial_pd)  # fore-aft mirror (omega.physics.mirror)
         # the target the low level holds at reset (also the observation's "previous target")
         self._initial_target = self.serial_nominal.astype(jnp.float32) if self.serial_pd else self._nominal_motor
         if self.hfield is not None:
