@@ -312,6 +312,7 @@ DOCS_POLICIES = [
     ("ablation_paper1300_osc2_vmean_fine_cpu1024_proposed_seed4.npz", 1300, "proposed"),
     ("ablation_paper1150_merged_cpu1024_proposed_seed0.npz", 1150, "proposed"),
     ("ablation_paper1150_merged_cpu1024_proposed_seed1.npz", 1150, "proposed"),
+    ("ablation_paper1550_sym_cpu1024_proposed_seed4.npz", 1550, "proposed"),
 ]
 
 
