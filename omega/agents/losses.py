@@ -133,7 +133,8 @@ def symmetry_loss(nets: Networks, params: Params, batch: Batch, variant: jax.Arr
     for M_o o (its latent has no known mirror, so the mirrored robot's encoder output is what it
     would see), with the encoder's gradient stopped as in the actor's PPO loss. The mirror acts on
     raw observations: normalised values are un-normalised, mirrored and normalised again with the
-    same statistics. Gradients reach the actor through both sides.
+    same statistics (an entry that the normalisation clipped is un-normalised from its clipped
+    value). Gradients reach the actor through both sides.
     """
     tr = batch.transition
     m = sym.mirror
