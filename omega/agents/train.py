@@ -194,9 +194,10 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None) -> Traine
             mbs = constrain(mbs, 1)
             return jax.lax.scan(sgd_step, carry, (mbs, jax.random.split(k_mb, M)))
 
-        # the statistics that normalised this rollout (the symmetry loss un-normalises with them)
-        norm = ((state.obs_stats.mean["state"], state.obs_stats.std["state"]) if config.normalize_observations
-                else (jnp.zeros(env.observation_size), jnp.ones(env.observation_size)))
+        # the statistics that normalised this rollout, for the symmetry loss only (it un-normalises with them)
+        norm = () if not use_sym else (
+            (state.obs_stats.mean["state"], state.obs_stats.std["state"]) if config.normalize_observations
+            else (jnp.zeros(env.observation_size), jnp.ones(env.observation_size)))
         carry = (state.params, state.policy_opt_state, state.estimator_opt_state,
                  state.learning_rate, state.variant, norm)
         (params, p_opt, e_opt, lr, _, _), aux = jax.lax.scan(
