@@ -33,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from omega.agents.critic_input import widen_critic_input  # noqa: E402
+from omega.agents.history_input import encoder_history_len, widen_encoder_history  # noqa: E402
 from omega.agents.runner import run_stages  # noqa: E402
 from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
@@ -119,7 +120,8 @@ def tabulate(res, runs, variants, speeds, periods, env_cfg):
     return rows, per_variant, summary, ranking
 
 
-def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic: bool = False):
+def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic: bool = False,
+                        widen_history: bool = False):
     """``state`` (an initial sweep state of ``runs``) with the params, observation statistics,
     variant and iteration of each run replaced by those saved in ``file`` (policies.npz): for
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
@@ -127,7 +129,9 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of
     ``state``). ``widen_critic``: a saved critic without the 2 entries of
     ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
-    v̄'s statistics start from those of the command it tracks)."""
+    v̄'s statistics start from those of the command it tracks). ``widen_history``: a saved
+    encoder with a shorter window than this env's ``history_len`` is lengthened to it
+    (omega.agents.history_input: zero weights on the older frames, so the same outputs)."""
     got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
 
     mean = state.obs_stats.mean  # the critic's input is o_t + the privileged part
@@ -143,6 +147,16 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
             raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s critic takes a privileged state of {have} "
                              f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's, "
                              "or --widen-critic to add v̄ to a saved critic)")
+    obs_size = int(np.shape(mean["state"])[-1])
+    want_h = encoder_history_len(jax.tree.map(lambda x: x[0], state.params), obs_size)
+    for (v, seed), g in zip(runs, got):
+        have_h = encoder_history_len(g["params"], obs_size)
+        if widen_history and have_h < want_h:
+            g["params"] = widen_encoder_history(g["params"], obs_size, want_h)
+        elif have_h != want_h:
+            raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s encoder reads a history of {have_h} steps, "
+                             f"this env's is {want_h} (--env history_len must match the saved run's, or "
+                             "--widen-history to lengthen a saved encoder's window)")
     lr = np.asarray(state.learning_rate).copy()
     for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
         if g.get("learning_rate") is not None:
@@ -283,6 +297,9 @@ def main(argv=None):
     p.add_argument("--widen-critic", action="store_true",
                    help="with --init-from and --env critic_vel_mean=True: give a saved critic that lacks the running "
                         "mean velocity its 2 inputs (zero weights at first, so the same values)")
+    p.add_argument("--widen-history", action="store_true",
+                   help="with --init-from and a longer --env history_len: lengthen a saved encoder's window to it "
+                        "(zero weights on the older frames at first, so the same estimates and actions)")
     p.add_argument("--eval-robot", choices=(*EVAL_ROBOTS, "both"), default="both",
                    help="evaluate on the randomized robot (each episode a draw from the training randomization), on "
                         "the nominal robot (no randomization, latency or sensor noise), or both (default; a table, "
@@ -321,12 +338,16 @@ def main(argv=None):
         if stage_env.privileged_size != env.privileged_size:  # the critic's input size is fixed at chunk 0
             raise SystemExit(f"--env-from {start}:{' '.join(assignments)}: the privileged state would change size "
                              f"({env.privileged_size} -> {stage_env.privileged_size}); set critic_vel_mean with --env")
+        if stage_env.history_len != env.history_len:  # so is the encoder's
+            raise SystemExit(f"--env-from {start}:{' '.join(assignments)}: the history window would change length "
+                             f"({env.history_len} -> {stage_env.history_len}); set history_len with --env")
         stages.append((start, make_sweep_chunk(make_trainer(tcfg, stage_env), a.sweep)[0]))
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     start_chunk = 0
     if a.init_from and not a.eval_only:
         state = fresh_optimiser_rate(state_from_policies(state, Path(a.init_from), runs, a.preset,
-                                                         widen_critic=a.widen_critic), tcfg.ppo)
+                                                         widen_critic=a.widen_critic, widen_history=a.widen_history),
+                                     tcfg.ppo)
         start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
         print(f"[ablation] runs start from {a.init_from} (iteration {start_chunk * tcfg.iterations_per_chunk}, "
               f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments, the learning rate from "

@@ -150,7 +150,7 @@ def main(argv=None):
     for item, rz in configs.items():
         t0 = time.perf_counter()
         env = HopperEnv(EnvConfig(randomization=rz, planar=a.planar, push=PushConfig(random_interval_s=0.0),
-                                  episode_length_s=a.seconds + 1.0))
+                                  episode_length_s=a.seconds + 1.0, history_len=info["networks"].history_len))
         dt = env.config.control_dt
         steps = int(round(a.seconds / dt))
         ev = jax.jit(jax.vmap(make_evaluator(env, info["policy"], steps, record=True), in_axes=(None,) * 5 + (0,)))

@@ -156,7 +156,7 @@ def main(argv=None):
     info = load_policy_or_exit(a.policy, (a.variant, a.seed), a.preset, "perturbation")
     meta = {"path": str(info["path"]), "run_index": info["run_index"], "iteration": info["iteration"],
             "variant": a.variant, "seed": a.seed, "robot": a.robot}
-    env = HopperEnv(with_robot(EnvConfig(episode_length_s=a.seconds + 1.0, push=PushConfig(
+    env = HopperEnv(with_robot(EnvConfig(episode_length_s=a.seconds + 1.0, history_len=info["networks"].history_len, push=PushConfig(
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))), a.robot))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))

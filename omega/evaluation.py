@@ -33,9 +33,13 @@ def make_policy(nets: Networks, normalize: bool = True, obs_clip: float | None =
     the actor's mean action (deterministic) and the encoder's explicit estimates (yaw frame,
     m/s; contact probability). ``obs`` needs 'state' and 'history' only: the actor never sees the
     privileged state, so an env whose privileged state differs in size from the training env's
-    (``EnvConfig.critic_vel_mean``) evaluates the same policy."""
+    (``EnvConfig.critic_vel_mean``) evaluates the same policy. An env whose history window is not
+    the encoder's (``EnvConfig.history_len``) is a ValueError when the policy is traced."""
 
     def policy(params, obs_stats, variant, obs):
+        if obs["history"].shape[-2] != nets.history_len:  # static shapes: raised when traced
+            raise ValueError(f"the policy's encoder reads a history of {nets.history_len} steps, the env gives "
+                             f"{obs['history'].shape[-2]}: build the env with EnvConfig(history_len={nets.history_len})")
         state = normalize_leaf(obs_stats, "state", obs["state"], obs_clip, normalize)
         history = normalize_leaf(obs_stats, "state", obs["history"], obs_clip, normalize)  # o_t's statistics
         mean, _, enc = policy_forward(nets, params, history, state, variant)

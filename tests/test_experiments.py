@@ -281,6 +281,49 @@ def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
                                   np.asarray(saved["params"]["actor"]["params"]["mean"]["kernel"]))
 
 
+def test_a_history_window_of_another_length_is_refused(tmp_path):
+    """A saved 5-step encoder continued in an env with a longer history_len, without
+    --widen-history, or a later stage that changes history_len, stops with a clear message
+    before any training."""
+    from experiments.ablation import main
+
+    policy = "docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz"
+    small = ["--preset", "paper", "--variants", "proposed", "--seeds", "1", "--envs", "4", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match="encoder reads a history of 5 steps, this env's is 8"):
+        main(small + ["--init-from", policy, "--env", "history_len=8"])
+    with pytest.raises(SystemExit, match=r"history window would change length \(5 -> 8\)"):
+        main(small + ["--env-from", "3:history_len=8"])
+
+
+def test_widen_history_continues_a_saved_encoder_with_a_longer_window():
+    """--widen-history: the saved 5-step policy of a docs file, continued with history_len=8,
+    gives the saved policy's action, velocity and contact estimates (load_policy's own networks
+    on the newest 5 frames) for any content of the 3 older frames."""
+    from experiments.ablation import state_from_policies
+    from experiments.common import PRESETS, init_sweep, train_config, training_env
+    from omega.agents.train import make_trainer
+    from omega.api import load_policy
+    from omega.evaluation import make_policy
+
+    policy = Path("docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz")
+    preset = dict(PRESETS["paper"], num_envs=4)
+    env = training_env(preset, overrides=["history_len=8"])
+    trainer = make_trainer(train_config(preset), env)
+    state = state_from_policies(init_sweep(trainer, [("proposed", 0)]), policy, [("proposed", 0)], "paper",
+                                widen_history=True)
+    _, saved = load_policy(str(policy), ("proposed", 0), preset="paper")
+    rng = np.random.default_rng(4)
+    O = env.observation_size
+    hist = jnp.asarray(rng.normal(0.0, 1.0, (6, 8, O)), jnp.float32)
+    old = saved["policy"](saved["params"], saved["obs_stats"], saved["variant"],
+                          {"state": hist[:, -1], "history": hist[:, -5:]})
+    one = jax.tree.map(lambda a: a[0], state)
+    pol = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
+    new = pol(one.params, one.obs_stats, one.variant, {"state": hist[:, -1], "history": hist})
+    for a, b in zip(old, new):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+
+
 def test_nominal_eval_robot_draws_the_modelled_robot_every_episode():
     """eval_env(robot="nominal"): every episode's parameters are those of the MJCF model and the
     config (masses, CoM, friction 0.8, gains, no latency, no noise), whatever the key and even
