@@ -325,3 +325,35 @@ def test_stand_in_sensors_agree_with_mujoco(planar):
     np.testing.assert_allclose(s.imu_gyro, vel[:3], atol=1e-9)
     np.testing.assert_allclose(s.motor_pos, b.data.qpos[b.index.motor_qpos], atol=0)
     assert s.time_s == pytest.approx(5 * 0.002)
+
+
+def test_loop_refuses_a_policy_with_another_history_window():
+    """A checkpoint policy whose encoder reads 25 steps (docs policy of the longer-history probe)
+    is refused by a loop built for the paper's 5, with a message naming the setting; with
+    LoopConfig(history_len=25) the loop runs it and hands it a (25, 17) history."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "policies" / "ablation_paper1550_h25_cpu1024_proposed_seed4.npz"
+    pol = load_checkpoint_policy(path, preset="paper")
+    assert pol.history_len == 25
+    with pytest.raises(ValueError, match=r"LoopConfig\(history_len=25\)"):
+        DeploymentLoop(pol, StandInBackend(planar=True), LoopConfig())
+    # the exported NumPy policy, passed as its bound .action as on the robot, is refused too
+    from experiments.common import PRESETS, train_config
+    from omega.deploy.export import NumpyPolicy, PolicyWeights
+
+    w = PolicyWeights.from_params(pol.params, pol.obs_stats, pol.variant, normalize=pol.normalize, obs_clip=pol.obs_clip,
+                                  activation=train_config(PRESETS["paper"]).network.activation)
+    assert NumpyPolicy(w).history_len == 25
+    with pytest.raises(ValueError, match=r"LoopConfig\(history_len=25\)"):
+        DeploymentLoop(NumpyPolicy(w).action, StandInBackend(planar=True), LoopConfig())
+    seen = []
+
+    def spy(obs):
+        seen.append(np.shape(obs["history"]))
+        return pol(obs)
+
+    spy.history_len = pol.history_len
+    loop = DeploymentLoop(spy, StandInBackend(planar=True), LoopConfig(history_len=25))
+    out = loop.tick()
+    assert seen == [(25, 17)] and np.all(np.isfinite(out["tau"]))

@@ -246,6 +246,11 @@ class NumpyPolicy:
         contact = 1 / (1 + np.exp(-contact_logit))
         return action, velocity, contact
 
+    @property
+    def history_len(self) -> int:
+        """H, the control steps of history that the encoder reads."""
+        return int(self.weights.history_len)
+
     def action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """``obs_dict -> raw action``, the policy interface of :class:`omega.deploy.loop.DeploymentLoop`."""
         return self(obs["history"], obs["state"])[0]
@@ -375,6 +380,12 @@ class OnnxPolicy:
         if single:
             return action[0], velocity[0], contact[0]
         return action, velocity, contact
+
+    @property
+    def history_len(self) -> Optional[int]:
+        """H, the control steps of history that the encoder reads (from the model's metadata)."""
+        h = self.meta.get("history_len")
+        return None if h is None else int(h)
 
     def action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """``obs_dict -> raw action``, the policy interface of :class:`omega.deploy.loop.DeploymentLoop`."""

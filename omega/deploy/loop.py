@@ -420,6 +420,11 @@ class DeploymentLoop:
         self.config = config.validate()
         if abs(backend.pd_dt - 1.0 / config.pd_hz) > 1e-9:
             raise ValueError(f"backend PD period {backend.pd_dt} s does not match pd_hz {config.pd_hz}")
+        # a trained policy knows its encoder's window (so does the object of a bound method: policy.action)
+        h = getattr(policy, "history_len", getattr(getattr(policy, "__self__", None), "history_len", None))
+        if h is not None and int(h) != config.history_len:
+            raise ValueError(f"the policy's encoder reads a history of {int(h)} steps, LoopConfig.history_len is "
+                             f"{config.history_len}: set LoopConfig(history_len={int(h)})")
         self.policy, self.backend = policy, backend
         self.action_map = action_map or TorqueMappingActions()
         self.obs = ObservationBuilder(command, period, config.history_len)
@@ -562,6 +567,11 @@ class CheckpointPolicy:
         self.info = info or {}
         self.last_velocity = np.zeros(3)
         self.last_contact = 0.0
+
+    @property
+    def history_len(self) -> int:
+        """H, the control steps of history that the encoder reads."""
+        return int(self.nets.history_len)
 
     def jax_policy(self) -> Callable:
         """The underlying ``policy(params, obs_stats, variant, obs)`` (for omega.evaluation in the
