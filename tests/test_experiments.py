@@ -238,18 +238,25 @@ def test_init_from_holds_the_learning_rate_for_one_iteration():
     np.testing.assert_array_equal(np.asarray(fresh_optimiser_rate(saved, fixed).learning_rate), np.asarray(saved.learning_rate))
 
 
-def test_a_privileged_state_of_another_size_is_refused(tmp_path):
-    """critic_vel_mean makes the critic's input 2 entries longer: continuing a saved 26-entry
-    critic with it on, or switching it on in a later stage, stops with a clear message before
-    any training (not a shape error inside the jitted step)."""
+@pytest.mark.parametrize("setting, saved_msg, stage_msg", [
+    # critic_vel_mean makes the critic's input 2 entries longer
+    ("critic_vel_mean=True", "privileged state of 26 entries, this env's has 28", r"privileged state would change size \(26 -> 28\)"),
+    # a longer history_len makes the encoder's input 3 frames longer
+    ("history_len=8", "encoder reads a history of 5 steps, this env's is 8", r"history window would change length \(5 -> 8\)"),
+])
+def test_a_network_input_of_another_size_is_refused(tmp_path, setting, saved_msg, stage_msg):
+    """Continuing a saved policy (critic of 26 entries, encoder of 5 steps) in an env whose
+    network inputs are longer, without --widen-critic / --widen-history, or switching the
+    setting on in a later stage, stops with a clear message before any training (not a shape
+    error inside the jitted step)."""
     from experiments.ablation import main
 
     policy = "docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz"
     small = ["--preset", "paper", "--variants", "proposed", "--seeds", "1", "--envs", "4", "--out", str(tmp_path)]
-    with pytest.raises(SystemExit, match="privileged state of 26 entries, this env's has 28"):
-        main(small + ["--init-from", policy, "--env", "critic_vel_mean=True"])
-    with pytest.raises(SystemExit, match=r"privileged state would change size \(26 -> 28\)"):
-        main(small + ["--env-from", "3:critic_vel_mean=True"])
+    with pytest.raises(SystemExit, match=saved_msg):
+        main(small + ["--init-from", policy, "--env", setting])
+    with pytest.raises(SystemExit, match=stage_msg):
+        main(small + ["--env-from", f"3:{setting}"])
 
 
 def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
@@ -279,20 +286,6 @@ def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(one.params["actor"]["params"]["mean"]["kernel"]),
                                   np.asarray(saved["params"]["actor"]["params"]["mean"]["kernel"]))
-
-
-def test_a_history_window_of_another_length_is_refused(tmp_path):
-    """A saved 5-step encoder continued in an env with a longer history_len, without
-    --widen-history, or a later stage that changes history_len, stops with a clear message
-    before any training."""
-    from experiments.ablation import main
-
-    policy = "docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz"
-    small = ["--preset", "paper", "--variants", "proposed", "--seeds", "1", "--envs", "4", "--out", str(tmp_path)]
-    with pytest.raises(SystemExit, match="encoder reads a history of 5 steps, this env's is 8"):
-        main(small + ["--init-from", policy, "--env", "history_len=8"])
-    with pytest.raises(SystemExit, match=r"history window would change length \(5 -> 8\)"):
-        main(small + ["--env-from", "3:history_len=8"])
 
 
 def test_widen_history_continues_a_saved_encoder_with_a_longer_window():
