@@ -259,28 +259,34 @@ def test_a_network_input_of_another_size_is_refused(tmp_path, setting, saved_msg
         main(small + ["--env-from", f"3:{setting}"])
 
 
-def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
-    """--widen-critic: the saved 26-entry critic of a docs policy, continued in an env with
-    critic_vel_mean, gives the saved critic's values (through load_policy's own networks) for any
-    v̄; the actor is the saved one."""
+def _continued_from_docs_policy(setting: str, **widen):
+    """(env, trainer, one run's continued state, load_policy's info of the saved run) for a docs
+    policy continued with ``--env setting`` and the ``widen_*`` flag(s) of state_from_policies."""
     from experiments.ablation import state_from_policies
     from experiments.common import PRESETS, init_sweep, train_config, training_env
-    from omega.agents.normalization import normalize_leaf
     from omega.agents.train import make_trainer
     from omega.api import load_policy
 
     policy = Path("docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz")
     preset = dict(PRESETS["paper"], num_envs=4)
-    env = training_env(preset, overrides=["critic_vel_mean=True"])
+    env = training_env(preset, overrides=[setting])
     trainer = make_trainer(train_config(preset), env)
-    state = state_from_policies(init_sweep(trainer, [("proposed", 0)]), policy, [("proposed", 0)], "paper",
-                                widen_critic=True)
+    state = state_from_policies(init_sweep(trainer, [("proposed", 0)]), policy, [("proposed", 0)], "paper", **widen)
     _, saved = load_policy(str(policy), ("proposed", 0), preset="paper")
+    return env, trainer, jax.tree.map(lambda a: a[0], state), saved
+
+
+def test_widen_critic_continues_a_saved_critic_with_the_mean_velocity():
+    """--widen-critic: the saved 26-entry critic of a docs policy, continued in an env with
+    critic_vel_mean, gives the saved critic's values (through load_policy's own networks) for any
+    v̄; the actor is the saved one."""
+    from omega.agents.normalization import normalize_leaf
+
+    env, trainer, one, saved = _continued_from_docs_policy("critic_vel_mean=True", widen_critic=True)
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(0.0, 1.0, (8, env.observation_size + 26)), jnp.float32)
     v_bar = jnp.asarray(rng.uniform(-0.4, 0.4, (8, 2)), jnp.float32)
     old = saved["networks"].critic.apply(saved["params"]["critic"], normalize_leaf(saved["obs_stats"], "privileged_state", x, None))
-    one = jax.tree.map(lambda a: a[0], state)
     new = trainer.networks.critic.apply(one.params["critic"], normalize_leaf(one.obs_stats, "privileged_state",
                                                                           jnp.concatenate([x, v_bar], 1), None))
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-4, atol=1e-4)
@@ -292,25 +298,14 @@ def test_widen_history_continues_a_saved_encoder_with_a_longer_window():
     """--widen-history: the saved 5-step policy of a docs file, continued with history_len=8,
     gives the saved policy's action, velocity and contact estimates (load_policy's own networks
     on the newest 5 frames) for any content of the 3 older frames."""
-    from experiments.ablation import state_from_policies
-    from experiments.common import PRESETS, init_sweep, train_config, training_env
-    from omega.agents.train import make_trainer
-    from omega.api import load_policy
     from omega.evaluation import make_policy
 
-    policy = Path("docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz")
-    preset = dict(PRESETS["paper"], num_envs=4)
-    env = training_env(preset, overrides=["history_len=8"])
-    trainer = make_trainer(train_config(preset), env)
-    state = state_from_policies(init_sweep(trainer, [("proposed", 0)]), policy, [("proposed", 0)], "paper",
-                                widen_history=True)
-    _, saved = load_policy(str(policy), ("proposed", 0), preset="paper")
+    env, trainer, one, saved = _continued_from_docs_policy("history_len=8", widen_history=True)
     rng = np.random.default_rng(4)
     O = env.observation_size
     hist = jnp.asarray(rng.normal(0.0, 1.0, (6, 8, O)), jnp.float32)
     old = saved["policy"](saved["params"], saved["obs_stats"], saved["variant"],
                           {"state": hist[:, -1], "history": hist[:, -5:]})
-    one = jax.tree.map(lambda a: a[0], state)
     pol = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
     new = pol(one.params, one.obs_stats, one.variant, {"state": hist[:, -1], "history": hist})
     for a, b in zip(old, new):
