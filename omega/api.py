@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omega.agents import checkpoint as ckpt
+from omega.agents.history_input import encoder_history_len
 from omega.agents.networks import init_params, make_networks
 from omega.agents.normalization import init_obs_stats
 from omega.agents.variants import VARIANTS
@@ -164,9 +165,8 @@ def load_policy(path: str, run: Run = ("proposed", 0), preset: str = "cpu", envs
     st = raw["obs_stats"]
     obs_size = int(np.shape(st["mean"]["state"])[-1])
     priv_size = int(np.shape(st["mean"]["privileged_state"])[-1]) - obs_size
-    enc_in = int(np.shape(params["encoder"]["params"]["trunk"]["dense_0"]["kernel"])[0])
     action_size = int(np.shape(params["actor"]["params"]["mean"]["kernel"])[-1])
-    nets = make_networks(config.network, obs_size, priv_size, enc_in // obs_size, action_size)
+    nets = make_networks(config.network, obs_size, priv_size, encoder_history_len(params, obs_size), action_size)
     expected = jax.eval_shape(lambda: init_params(nets, jax.random.PRNGKey(0)))
     got = jax.tree.map(lambda x: x.shape, params)
     if jax.tree.map(lambda x: x.shape, expected) != got:

@@ -16,6 +16,7 @@ from typing import Any, Dict, Tuple
 import jax.numpy as jnp
 import numpy as np
 
+from omega.agents.networks import first_layer_kernel, with_first_layer_kernel
 from omega.agents.normalization import ObsStats
 
 
@@ -40,12 +41,9 @@ def widen_critic_input(params: Dict[str, Any], obs_stats: ObsStats, prior_mean, 
     if not np.all(prior_std > 0):
         raise ValueError(f"prior_std must be > 0, got {prior_std}")
     k = prior_mean.size
-    dense0 = params["critic"]["params"]["trunk"]["dense_0"]
-    kernel = jnp.asarray(dense0["kernel"])
-    widened = {**dense0, "kernel": jnp.concatenate([kernel, jnp.zeros((k, kernel.shape[1]), kernel.dtype)], axis=0)}
-    trunk = {**params["critic"]["params"]["trunk"], "dense_0": widened}
-    critic = {**params["critic"], "params": {**params["critic"]["params"], "trunk": trunk}}
-    new_params = {**params, "critic": critic}
+    kernel = jnp.asarray(first_layer_kernel(params, "critic"))
+    new_params = with_first_layer_kernel(
+        params, "critic", jnp.concatenate([kernel, jnp.zeros((k, kernel.shape[1]), kernel.dtype)], axis=0))
 
     n = float(int(obs_stats.count))  # brax's UInt64 sample count
 

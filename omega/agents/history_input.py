@@ -15,10 +15,12 @@ from typing import Any, Dict
 
 import jax.numpy as jnp
 
+from omega.agents.networks import first_layer_kernel, with_first_layer_kernel
+
 
 def encoder_history_len(params: Dict[str, Any], obs_size: int) -> int:
     """H of the saved encoder in ``params`` (its first layer reads H * obs_size inputs)."""
-    rows = int(params["encoder"]["params"]["trunk"]["dense_0"]["kernel"].shape[0])
+    rows = int(first_layer_kernel(params, "encoder").shape[0])
     if obs_size <= 0 or rows % obs_size:
         raise ValueError(f"the encoder's first layer reads {rows} inputs, not a whole number of "
                          f"observations of {obs_size}")
@@ -40,10 +42,6 @@ def widen_encoder_history(params: Dict[str, Any], obs_size: int, history_len: in
     h = encoder_history_len(params, obs_size)
     if history_len < h:
         raise ValueError(f"history_len {history_len} is shorter than the saved encoder's {h} frames")
-    dense0 = params["encoder"]["params"]["trunk"]["dense_0"]
-    kernel = jnp.asarray(dense0["kernel"])
+    kernel = jnp.asarray(first_layer_kernel(params, "encoder"))
     pad = jnp.zeros(((history_len - h) * obs_size, kernel.shape[1]), kernel.dtype)
-    widened = {**dense0, "kernel": jnp.concatenate([pad, kernel], axis=0)}
-    trunk = {**params["encoder"]["params"]["trunk"], "dense_0": widened}
-    encoder = {**params["encoder"], "params": {**params["encoder"]["params"], "trunk": trunk}}
-    return {**params, "encoder": encoder}
+    return with_first_layer_kernel(params, "encoder", jnp.concatenate([pad, kernel], axis=0))

@@ -157,6 +157,21 @@ def init_params(nets: Networks, key: jax.Array) -> Dict[str, dict]:
     }
 
 
+def first_layer_kernel(params: Dict[str, dict], network: str) -> jax.Array:
+    """The kernel (inputs, hidden) of the first trunk layer of ``network`` ('encoder' or
+    'critic') in one run's params."""
+    return params[network]["params"]["trunk"]["dense_0"]["kernel"]
+
+
+def with_first_layer_kernel(params: Dict[str, dict], network: str, kernel: jax.Array) -> Dict[str, dict]:
+    """One run's params with the first trunk layer's kernel of ``network`` replaced (a new
+    input width, e.g. omega.agents.critic_input / history_input); the rest is shared, not copied."""
+    net = params[network]
+    trunk = net["params"]["trunk"]
+    dense0 = {**trunk["dense_0"], "kernel": kernel}
+    return {**params, network: {**net, "params": {**net["params"], "trunk": {**trunk, "dense_0": dense0}}}}
+
+
 def actor_input(latent_mean: jax.Array, velocity: jax.Array, obs: jax.Array,
                 variant: jax.Array, stop_encoder_grad: bool) -> jax.Array:
     """Concatenate [use_latent * μ_t, use_estimate * v̂_t, o_t] (..., latent+3+obs).
