@@ -315,6 +315,9 @@ DOCS_POLICIES = [
     ("ablation_paper1550_sym_cpu1024_proposed_seed4.npz", 1550, "proposed"),
     ("ablation_paper1550_h25_cpu1024_proposed_seed4.npz", 1550, "proposed"),  # a 25-step encoder window
     ("ablation_paper1550_h25_cpu1024_proposed_seed1.npz", 1550, "proposed"),
+    ("ablation_paper1550_h25_cpu1024_proposed_seed0.npz", 1550, "proposed"),
+    ("ablation_paper1550_h25_cpu1024_proposed_seed2.npz", 1550, "proposed"),
+    ("ablation_paper1550_h25_cpu1024_proposed_seed3.npz", 1550, "proposed"),
 ]
 
 
