@@ -93,8 +93,9 @@
 # GPU can answer (the CPU at 1,024 envs learns per env step, ~3,200 iterations for the preset's 800; docs/results.md, the
 # seventh probe): the preset from scratch with the off-schedule penalty -2.0 from the start, in two calls as in the fifteenth
 # session with ABL_ARGS="--env rewards.weights.off_schedule_contact=-2.0" (~20 min of device time; mv runs/ablation_paper first).
-# Fourth (twenty-fourth session, docs/results.md: a 25-step estimator history took two CPU seeds of the recipe to 0.056-0.058
-# nominal, 0.111-0.122 randomized): the same from scratch with ABL_ARGS="--env history_len=25" (not the paper's H = 5).
+# Fourth, and last (docs/results.md: a 25-step estimator history took two CPU seeds of the recipe to 0.056-0.058 nominal, but
+# over five seeds 0.066 +- 0.009, and a seed-2 control with H = 5 got as far in the same 250 iterations): the same from
+# scratch with ABL_ARGS="--env history_len=25" (not the paper's H = 5), only if device time is left after the others.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
