@@ -313,11 +313,7 @@ DOCS_POLICIES = [
     ("ablation_paper1150_merged_cpu1024_proposed_seed0.npz", 1150, "proposed"),
     ("ablation_paper1150_merged_cpu1024_proposed_seed1.npz", 1150, "proposed"),
     ("ablation_paper1550_sym_cpu1024_proposed_seed4.npz", 1550, "proposed"),
-    ("ablation_paper1550_h25_cpu1024_proposed_seed4.npz", 1550, "proposed"),  # a 25-step encoder window
-    ("ablation_paper1550_h25_cpu1024_proposed_seed1.npz", 1550, "proposed"),
-    ("ablation_paper1550_h25_cpu1024_proposed_seed0.npz", 1550, "proposed"),
-    ("ablation_paper1550_h25_cpu1024_proposed_seed2.npz", 1550, "proposed"),
-    ("ablation_paper1550_h25_cpu1024_proposed_seed3.npz", 1550, "proposed"),
+    *[(f"ablation_paper1550_h25_cpu1024_proposed_seed{k}.npz", 1550, "proposed") for k in range(5)],  # 25-step window
 ]
 
 

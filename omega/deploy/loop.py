@@ -404,6 +404,18 @@ class Safety:
 # --------------------------------------------------------------------------------------------
 
 
+def _policy_history_len(policy) -> Optional[int]:
+    """The encoder window (control steps) that a trained policy declares as ``history_len``, read
+    from the policy or, for a bound method such as ``NumpyPolicy(w).action``, from its object;
+    None for a plain callable that declares none."""
+    owner = getattr(policy, "__self__", None)
+    for obj in (policy, owner):
+        h = getattr(obj, "history_len", None)
+        if h is not None:
+            return int(h)
+    return None
+
+
 class DeploymentLoop:
     """Policy at ``policy_hz``, motor PD at ``pd_hz``, safety every tick (module docstring).
 
@@ -420,11 +432,10 @@ class DeploymentLoop:
         self.config = config.validate()
         if abs(backend.pd_dt - 1.0 / config.pd_hz) > 1e-9:
             raise ValueError(f"backend PD period {backend.pd_dt} s does not match pd_hz {config.pd_hz}")
-        # a trained policy knows its encoder's window (so does the object of a bound method: policy.action)
-        h = getattr(policy, "history_len", getattr(getattr(policy, "__self__", None), "history_len", None))
-        if h is not None and int(h) != config.history_len:
-            raise ValueError(f"the policy's encoder reads a history of {int(h)} steps, LoopConfig.history_len is "
-                             f"{config.history_len}: set LoopConfig(history_len={int(h)})")
+        h = _policy_history_len(policy)
+        if h is not None and h != config.history_len:
+            raise ValueError(f"the policy's encoder reads a history of {h} steps, LoopConfig.history_len is "
+                             f"{config.history_len}: set LoopConfig(history_len={h})")
         self.policy, self.backend = policy, backend
         self.action_map = action_map or TorqueMappingActions()
         self.obs = ObservationBuilder(command, period, config.history_len)
