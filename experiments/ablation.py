@@ -41,7 +41,7 @@ from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from omega.physics.env import OBS_COMMAND_PERIOD, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
-    EVAL_ROBOTS, add_common_args, eval_env, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    EVAL_ROBOTS, add_common_args, add_integrator_arg, eval_env, integrator_from_args, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, with_train_settings, write_json,
 )
 
@@ -52,14 +52,16 @@ CPU_GRID_SPEEDS = (-0.3, 0.0, 0.3, 0.5)
 CPU_GRID_PERIODS = (0.36, 0.40, 0.48)
 
 
-def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=(), robot: str = "randomized"):
+def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=(), robot: str = "randomized",
+                   integrator=None):
     """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes,
-    on the ``robot`` of experiments.common.EVAL_ROBOTS (the same episode keys for both robots).
+    on the ``robot`` of experiments.common.EVAL_ROBOTS (the same episode keys for both robots),
+    through the outer command loop ``integrator`` if given (omega.evaluation.make_evaluator).
     Returns dict of arrays with shape (runs, len(periods), len(speeds), episodes)."""
     env = eval_env(preset, overrides=overrides, robot=robot)
     policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
     steps = int(round(preset["eval_seconds"] * env.config.policy_hz))
-    evaluate = make_evaluator(env, policy, steps)
+    evaluate = make_evaluator(env, policy, steps, integrator=integrator)
     n_ep = preset["eval_episodes"]
     pp, ss = np.meshgrid(np.asarray(periods), np.asarray(speeds), indexing="ij")
     cmd = np.stack([ss, np.zeros_like(ss)], -1).reshape(-1, 2)
@@ -80,7 +82,7 @@ def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, ove
     return {k: np.asarray(v).reshape(v.shape[0], len(periods), len(speeds), n_ep) for k, v in out.items()}
 
 
-METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "flight_fraction")
+METRICS = ("speed_error", "period_speed_error", "survived", "hop_period_s", "flight_fraction", "command_correction_x")
 # Output names and headings per evaluation robot (experiments.common.EVAL_ROBOTS): the randomized
 # robot's files keep the names they had before the nominal robot was added.
 ROBOT_SUFFIX = {"randomized": "", "nominal": "_nominal"}
@@ -307,9 +309,11 @@ def main(argv=None):
     p.add_argument("--single-stage", action="store_true",
                    help="train with --env only, without the preset's later stages (the paper preset raises the "
                         "tracking weight x3 for its last quarter; an explicit --env-from replaces those stages)")
+    add_integrator_arg(p)
     a = p.parse_args(argv)
     enable_compilation_cache()
     preset = resolve(a)
+    integrator = integrator_from_args(a)
     if a.init_from and not Path(a.init_from).is_file():
         raise SystemExit(f"--init-from: no policies file {a.init_from!r}")
     if not a.env_from and not a.single_stage:
@@ -383,7 +387,8 @@ def main(argv=None):
     for robot in robots:
         print(f"[ablation] evaluating {len(runs)} policies on the {robot} robot: {len(speeds)}x{len(periods)} cells x "
               f"{preset['eval_episodes']} episodes", flush=True)
-        res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env, robot=robot)
+        res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env, robot=robot,
+                             integrator=integrator)
         tables[robot] = tabulate(res, runs, variants, speeds, periods, env.config)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
@@ -409,7 +414,8 @@ def main(argv=None):
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,
                                    "calls": len(calls), "preset": preset, "env_overrides": a.env, "env_from": a.env_from,
                                    "iterations_trained": iterations, "env_steps_per_run": env_steps, "init_from": a.init_from,
-                                   "device": jax.devices()[0].device_kind})
+                                   "device": jax.devices()[0].device_kind,
+                                   "command_integrator": None if integrator is None else dataclasses.asdict(integrator)})
     lines = [f"# Ablation ({a.preset} preset)", "",
              f"{len(runs)} runs, {preset['num_envs']} envs each, {iterations} PPO iterations ({env_steps / 1e6:.1f} M env steps per run; "
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
@@ -419,7 +425,11 @@ def main(argv=None):
                 "batch's and this folder's; the saved policy's own training is not in them." if a.init_from else "")
              + (f" Training env: --env {a.env}" if a.env else "")
              + (f" Training config: --train {a.train}" if a.train else "")
-             + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from)]
+             + "".join(f"; from chunk {c + 1} on also {x}" for c, x in env_from)
+             + ("" if integrator is None else
+                f" Evaluated through the outer command integrator (not in the paper; omega.control.command_integrator): "
+                f"k_i = {integrator.gain_per_s} 1/s, correction bounded by {integrator.max_correction_mps} m/s, "
+                f"integrating from {integrator.settle_s} s; errors against the user's command.")]
     for robot, (_, _, summary, ranking) in tables.items():
         lines += ["", f"## {ROBOT_TITLE[robot]}", "",
                   "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "

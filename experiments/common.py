@@ -13,6 +13,7 @@ import numpy as np
 
 from omega.agents.config import PPOConfig, TrainConfig
 from omega.agents.variants import VARIANTS, variant_array
+from omega.control.command_integrator import CommandIntegratorConfig
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, assign_fields, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig
@@ -92,6 +93,29 @@ def load_policy_or_exit(path: str, run, preset: str, tag: str) -> dict:
         raise SystemExit(f"[{tag}] {path}: {e}")
     except (KeyError, ValueError, IndexError) as e:
         raise SystemExit(f"[{tag}] {path} does not hold run {run}: {e}")
+
+
+def add_integrator_arg(p: argparse.ArgumentParser) -> None:
+    """``--command-integrator K_I[,MAX[,SETTLE]]``: evaluate through the outer integral loop on the command."""
+    p.add_argument("--command-integrator", default=None, metavar="K_I[,MAX[,SETTLE]]",
+                   help="evaluate with an outer integral loop on the velocity command (omega.control.command_integrator; "
+                        "not in the paper): the policy is shown c - K_I * integral(v_est - c) dt, the correction bounded "
+                        "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0); errors are still against c")
+
+
+def integrator_from_args(args) -> CommandIntegratorConfig | None:
+    """The --command-integrator option as a config (None when absent); a malformed value is a SystemExit."""
+    spec = getattr(args, "command_integrator", None)
+    if spec is None:
+        return None
+    parts = [x.strip() for x in str(spec).split(",")]
+    names = ("gain_per_s", "max_correction_mps", "settle_s")
+    if not 1 <= len(parts) <= len(names):
+        raise SystemExit(f"--command-integrator {spec!r}: expected K_I[,MAX[,SETTLE]], e.g. 1.0 or 1.0,0.15,1.0")
+    try:
+        return CommandIntegratorConfig(**{n: float(x) for n, x in zip(names, parts)})
+    except ValueError as e:
+        raise SystemExit(f"--command-integrator {spec!r}: {e}")
 
 
 def time_budget_s(args) -> float | None:

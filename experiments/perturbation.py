@@ -30,6 +30,7 @@ from omega.utils import cpu_safe_xla_flags, enable_compilation_cache
 cpu_safe_xla_flags()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
@@ -39,7 +40,9 @@ import numpy as np  # noqa: E402
 from omega.evaluation import make_evaluator  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
-from experiments.common import EVAL_ROBOTS, PRESETS, load_policy_or_exit, with_robot, write_json  # noqa: E402
+from experiments.common import (  # noqa: E402
+    EVAL_ROBOTS, PRESETS, add_integrator_arg, integrator_from_args, load_policy_or_exit, with_robot, write_json,
+)
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
 PAPER_COMMAND_M_S = (0.2, 0.0)
@@ -149,7 +152,9 @@ def main(argv=None):
                    help="episode length [s]; recoveries are told up to (seconds - 5.7 - 2) s after the push")
     p.add_argument("--trials", type=int, default=DEFAULT_TRIALS,
                    help="episodes with different random draws (randomization, noise); the figure shows trial 0")
+    add_integrator_arg(p)
     a = p.parse_args(argv)
+    integrator = integrator_from_args(a)
     if a.trials < 1:
         raise SystemExit("[perturbation] --trials must be >= 1")
     enable_compilation_cache()
@@ -160,7 +165,7 @@ def main(argv=None):
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))), a.robot))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
-    evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True), in_axes=(None, None, None, None, None, 0)))
+    evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True, integrator=integrator), in_axes=(None, None, None, None, None, 0)))
     # The scheduled push is applied along the base's heading (yaw frame), like the command.
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.trials)])
     res = evaluate(info["params"], info["obs_stats"], info["variant"], jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), keys)
@@ -183,7 +188,8 @@ def main(argv=None):
                                            "survived_fraction": survived, "paper_recovery_s": PAPER_RECOVERY_S,
                                            "recovery_hold_s": RECOVERY_HOLD_S, "trials": trials,
                                            "command": PAPER_COMMAND_M_S, "period": PAPER_PERIOD_S, "push_time": PAPER_PUSH_TIME_S,
-                                           "push": PAPER_PUSH_M_S, "seconds": a.seconds, "checkpoint": meta})
+                                           "push": PAPER_PUSH_M_S, "seconds": a.seconds, "checkpoint": meta,
+                                           "command_integrator": None if integrator is None else dataclasses.asdict(integrator)})
     np.savez(out / "trace.npz", **tr)
     import matplotlib
 
@@ -198,6 +204,8 @@ def main(argv=None):
     for i, c in enumerate("xyz"):
         ax[1].plot(t, tr["base_lin_vel"][:, i], label=f"true v_{c}", color=f"C{i}")
         ax[1].plot(t, tr["velocity_estimate"][:, i], "--", label=f"estimated v_{c}", color=f"C{i}")
+    if integrator is not None:  # what the outer loop showed the policy instead of the 0.2 m/s command
+        ax[1].plot(t, tr["policy_command"][:, 0], ":", color="k", label="v_x command shown (integrator)")
     ax[1].set_ylabel("base velocity [m/s]")
     ax[1].legend(loc="upper right", fontsize=8, ncol=2)
     ax[2].plot(t, tr["contact"], label="contact")

@@ -24,6 +24,11 @@ import jax.numpy as jnp
 
 from omega.agents.networks import Networks, policy_forward
 from omega.agents.normalization import normalize_leaf
+from omega.agents.variants import ESTIMATE
+from omega.control.command_integrator import (
+    CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
+)
+from omega.physics.env import OBS_COMMAND_PERIOD
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
 
@@ -88,12 +93,18 @@ def gait_summary(acc: Dict[str, jnp.ndarray], dt: float) -> Dict[str, jnp.ndarra
     )
 
 
-def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False) -> Callable:
+def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False,
+                   integrator: CommandIntegratorConfig | None = None) -> Callable:
     """Build ``evaluate(params, obs_stats, variant, command (2,), period (), key) -> dict``, one
     episode of ``num_steps`` control steps without auto-reset (vmap it over episodes).
 
     With ``record`` the result also holds per-step traces (time, base velocity, estimate, serial
-    joints, motor torques, contact, phase, clearance).
+    joints, motor torques, contact, phase, clearance, the command the policy was shown).
+    With ``integrator`` (omega.control.command_integrator) the policy is shown the command
+    corrected by the outer integral loop on its own velocity estimate; the errors are still
+    measured against ``command``. A variant without the explicit estimate keeps the plain command.
+    The result holds ``command_correction_x`` / ``_y``, the mean of c' − c over the steps alive [m/s]
+    (0 without the integrator).
     """
     dt = env.config.control_dt
 
@@ -101,11 +112,22 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         state = env.with_command(env.reset(key), command, period)
         window = jnp.maximum(jnp.round(period / dt), 1.0)  # control steps per commanded period
         zero = jnp.float32(0.0)
-        init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero)
+        init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
+                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32))
+        has_estimate = variant[ESTIMATE] > 0
 
         def body(carry, k):
             s, acc = carry
-            action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
+            t0 = k.astype(jnp.float32) * dt
+            if integrator is None:
+                shown = command
+                action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
+                integral = acc["integral"]
+            else:
+                shown = corrected_command(integrator, acc["integral"], command)
+                action, v_est, c_est = policy(params, obs_stats, variant,
+                                              with_policy_command(s.obs, shown, OBS_COMMAND_PERIOD))
+                integral = integrator_update(integrator, acc["integral"], v_est[:2], command, t0, dt, has_estimate)
             s = env.step_no_reset(s, action)
             t = (k + 1).astype(jnp.float32) * dt
             gait = gait_update(acc["gait"], s.info, t)
@@ -117,18 +139,22 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             win_ok = closes & gait["alive"]  # alive now = alive through the whole window
             new = dict(gait=gait, err=acc["err"] + a * err, win_v=jnp.where(closes, 0.0, win_v),
                        win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
-                       windows=acc["windows"] + win_ok.astype(jnp.float32))
+                       windows=acc["windows"] + win_ok.astype(jnp.float32),
+                       integral=integral, correction=acc["correction"] + a * (shown - command))
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,
                              q_serial=s.info["q_serial"], q_parallel=s.info["q_parallel"], tau_parallel=s.info["tau_parallel"],
                              contact=s.info["contact"], phase=s.info["phase"], clearance=s.info["foot_clearance"],
-                             base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos)
+                             base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos,
+                             policy_command=shown)
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))
         out: Dict[str, jnp.ndarray] = gait_summary(acc["gait"], dt)
         out["speed_error"] = acc["err"] / jnp.maximum(acc["gait"]["steps"], 1)
+        correction = acc["correction"] / jnp.maximum(acc["gait"]["steps"], 1)
+        out["command_correction_x"], out["command_correction_y"] = correction[0], correction[1]
         out["period_speed_error"] = jnp.where(acc["windows"] > 0, acc["win_err"] / jnp.maximum(acc["windows"], 1.0), jnp.nan)
         if record:
             out["trace"] = trace

@@ -357,3 +357,40 @@ def test_loop_refuses_a_policy_with_another_history_window():
     loop = DeploymentLoop(spy, StandInBackend(planar=True), LoopConfig(history_len=25))
     out = loop.tick()
     assert seen == [(25, 17)] and np.all(np.isfinite(out["tau"]))
+
+
+def test_command_integrating_policy_shows_the_corrected_command():
+    """omega.deploy.CommandIntegratingPolicy in the loop, around a stand-in policy whose velocity
+    estimate is the command it is shown plus a bias b: v̂ − c = b − k_i·I, so the command it sees at
+    policy step n is c − b (1 − (1 − k_i Δt)^(n − n_settle)) once settled (the closed form of
+    tests/test_command_integrator.py's evaluator case). A policy keeping no estimate is refused."""
+    from omega.control.command_integrator import CommandIntegratorConfig
+    from omega.deploy import CommandIntegratingPolicy
+
+    bias, c = np.array([0.1, -0.05]), np.array([0.2, 0.05])
+
+    class Biased(Scripted):
+        last_velocity = np.zeros(3)
+
+        def __call__(self, obs):
+            a = super().__call__(obs)
+            self.last_velocity = np.array([obs["state"][11] + bias[0], obs["history"][0, 12] + bias[1], 0.0])
+            return a
+
+    inner = Biased([np.zeros(3)])
+    cfg = CommandIntegratorConfig(gain_per_s=2.0, max_correction_mps=1.0, settle_s=0.2)
+    pol = CommandIntegratingPolicy(inner, c, cfg, policy_hz=50.0)
+    q0 = TorqueMappingActions().initial_motor_target()
+    loop = DeploymentLoop(pol, FakeBackend([{"q": q0}]), LoopConfig(), command=tuple(c), period=0.4)
+    for _ in range(10 * 40):  # 40 policy steps at 10 PD ticks each
+        loop.tick()
+    seen = np.array([o["state"][11:13] for o in inner.seen])
+    assert len(seen) == 40
+    n = np.clip(np.arange(40) - 10, 0, None)  # settle_s = 0.2 s = 10 policy steps
+    want = c - bias[None] * (1.0 - (1.0 - 2.0 * 0.02) ** n)[:, None]
+    np.testing.assert_allclose(seen, want, atol=1e-5)
+    assert all(np.allclose(o["history"][:, 11:13], o["state"][11:13]) for o in inner.seen)
+    loop.reset()  # a new episode starts the integral from zero
+    assert np.all(pol.integral == 0) and pol.steps == 0
+    with pytest.raises(TypeError, match="last_velocity"):
+        CommandIntegratingPolicy(Scripted([np.zeros(3)]), c)

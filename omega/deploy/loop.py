@@ -443,6 +443,8 @@ class DeploymentLoop:
         self.reset()
 
     def reset(self) -> None:
+        if callable(getattr(self.policy, "reset", None)):  # a stateful policy (CommandIntegratingPolicy) starts over
+            self.policy.reset()
         self.ticks = 0
         self.policy_steps = 0
         self.t0: Optional[float] = None
@@ -597,6 +599,66 @@ class CheckpointPolicy:
         a, v, c = self._f(self.params, self.obs_stats, self.variant, o)
         self.last_velocity, self.last_contact = np.asarray(v), float(c)
         return np.asarray(a, dtype=np.float64)
+
+
+class CommandIntegratingPolicy:
+    """``obs_dict -> raw action``: ``policy`` shown the velocity command corrected by the outer
+    integral loop on its own velocity estimate (:mod:`omega.control.command_integrator`, not in the
+    paper; ``python -m experiments.ablation --command-integrator`` measures it in simulation), the
+    robot-side twin of ``omega.evaluation.make_evaluator(..., integrator=...)``: the same functions,
+    one step per policy call.
+
+    Args:
+      policy: an ``obs_dict -> raw action`` that keeps its last velocity estimate (3,) [m/s,
+        heading frame] in ``last_velocity`` after each call (:class:`CheckpointPolicy` does).
+      command: the user's (v_x, v_y) [m/s], as given to :class:`DeploymentLoop`.
+      config: a ``CommandIntegratorConfig`` (default: its defaults).
+      policy_hz: calls per second (the loop's ``LoopConfig.policy_hz``).
+    ``last_command_shown`` is the command of the last call; ``reset()`` starts a new episode (the
+    loop's ``reset`` calls it).
+    """
+
+    def __init__(self, policy, command, config=None, policy_hz: float = 50.0):
+        from omega.control.command_integrator import CommandIntegratorConfig
+        from omega.physics.env import OBS_COMMAND_PERIOD
+
+        if not hasattr(policy, "last_velocity"):
+            raise TypeError(f"{type(policy).__name__} keeps no last_velocity: the integrator needs the policy's own "
+                            "velocity estimate (use a CheckpointPolicy of a variant with the explicit estimate)")
+        variant = getattr(policy, "variant", None)
+        if variant is not None and float(np.asarray(variant)[1]) <= 0:
+            raise ValueError("this policy's variant has no explicit velocity estimate (latent only): nothing to integrate")
+        self.policy, self.config = policy, config or CommandIntegratorConfig()
+        self.command = np.asarray(command, np.float32).reshape(2)
+        self.dt = 1.0 / float(policy_hz)
+        self._slice = OBS_COMMAND_PERIOD
+        self.reset()
+
+    @property
+    def history_len(self) -> Optional[int]:
+        return _policy_history_len(self.policy)
+
+    def reset(self) -> None:
+        from omega.control.command_integrator import integrator_init
+
+        self.integral = np.asarray(integrator_init())
+        self.steps = 0
+        self.last_command_shown = self.command.copy()
+
+    def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
+        import jax.numpy as jnp
+
+        from omega.control.command_integrator import corrected_command, integrator_update, with_policy_command
+
+        shown = corrected_command(self.config, jnp.asarray(self.integral), jnp.asarray(self.command))
+        view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._slice)
+        action = self.policy({k: np.asarray(v) for k, v in view.items()})
+        v_est = np.asarray(self.policy.last_velocity, np.float32)[:2]
+        self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(v_est),
+                                                     jnp.asarray(self.command), self.steps * self.dt, self.dt))
+        self.last_command_shown = np.asarray(shown)
+        self.steps += 1
+        return action
 
 
 def load_checkpoint_policy(run_dir, variant: str = "proposed", seed: int = 0, run_index: Optional[int] = None,

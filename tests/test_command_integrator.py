@@ -1,0 +1,147 @@
+"""The outer integral loop on the velocity command (omega.control.command_integrator) and its
+wiring through omega.evaluation.make_evaluator, against closed-form predictions."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega.control.command_integrator import (
+    CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
+)
+
+DT = 0.02  # s, the env's control period (50 Hz)
+
+
+def _first_order_loop(cfg: CommandIntegratorConfig | None, disturbance: float, command: float, steps: int,
+                      tau_s: float = 0.3) -> np.ndarray:
+    """A velocity loop of time constant ``tau_s`` (v̇ = (c' + d − v)/τ, a policy that settles at the
+    command it is shown plus a steady offset d), its estimate exact; returns v over the steps."""
+    c = jnp.array([command, 0.0], jnp.float32)
+    d = jnp.array([disturbance, 0.0], jnp.float32)
+
+    def step(carry, k):
+        v, integral = carry
+        shown = c if cfg is None else corrected_command(cfg, integral, c)
+        if cfg is not None:
+            integral = integrator_update(cfg, integral, v, c, k * DT, DT)
+        v = v + DT / tau_s * (shown + d - v)
+        return (v, integral), v[0]
+
+    _, vs = jax.lax.scan(step, (jnp.zeros(2, jnp.float32), integrator_init()), jnp.arange(steps, dtype=jnp.float32))
+    return np.asarray(vs)
+
+
+def test_integral_action_removes_a_steady_offset():
+    """Without the loop a steady disturbance d leaves v = c + d (proportional action only); with it
+    the final value theorem of the PI loop gives v → c, as long as |d| is inside the bound."""
+    c, d = 0.2, 0.08
+    plain = _first_order_loop(None, d, c, 1000)
+    np.testing.assert_allclose(plain[-1], c + d, atol=1e-4)
+    cfg = CommandIntegratorConfig(gain_per_s=1.0, max_correction_mps=0.15, settle_s=1.0)
+    v = _first_order_loop(cfg, d, c, 1500)  # 30 s ≫ the loop's time constants (1/k_i, τ)
+    np.testing.assert_allclose(v[-1], c, atol=1e-3)
+    n = np.arange(1, int(1.0 / DT) + 1)  # before settle_s: the plain loop's step response from rest
+    np.testing.assert_allclose(v[:n.size], (c + d) * (1.0 - (1.0 - DT / 0.3) ** n), rtol=1e-5)
+
+
+def test_the_bound_saturates_the_correction():
+    """With |d| above the bound the correction stops at max_correction: v → c + d − max (anti-windup)."""
+    c, d = 0.0, -0.2
+    cfg = CommandIntegratorConfig(gain_per_s=2.0, max_correction_mps=0.05, settle_s=0.0)
+    v = _first_order_loop(cfg, d, c, 1500)
+    np.testing.assert_allclose(v[-1], c + d + 0.05, atol=1e-4)
+
+
+def test_update_holds_when_disabled_or_settling():
+    cfg = CommandIntegratorConfig(gain_per_s=1.0, max_correction_mps=0.15, settle_s=1.0)
+    i0 = jnp.array([0.01, -0.02], jnp.float32)
+    v, c = jnp.array([0.5, 0.5], jnp.float32), jnp.zeros(2, jnp.float32)
+    np.testing.assert_array_equal(integrator_update(cfg, i0, v, c, 0.5, DT), i0)  # t < settle_s
+    np.testing.assert_array_equal(integrator_update(cfg, i0, v, c, 1.5, DT, enabled=False), i0)
+    np.testing.assert_allclose(integrator_update(cfg, i0, v, c, 1.5, DT), i0 + DT * v, rtol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [dict(gain_per_s=0.0), dict(max_correction_mps=-1.0), dict(settle_s=-0.1)])
+def test_bad_config_is_an_error(bad):
+    with pytest.raises(ValueError):
+        CommandIntegratorConfig(**bad)
+
+
+def test_policy_view_changes_only_the_command():
+    from omega.physics.env import OBS_COMMAND_PERIOD
+
+    rng = np.random.default_rng(0)
+    obs = {"state": jnp.asarray(rng.normal(size=(20,)), jnp.float32),
+           "history": jnp.asarray(rng.normal(size=(5, 20)), jnp.float32), "privileged_state": jnp.zeros(3)}
+    new = with_policy_command(obs, jnp.array([0.7, -0.1]), OBS_COMMAND_PERIOD)
+    i = OBS_COMMAND_PERIOD.start
+    want_state = np.asarray(obs["state"]).copy()
+    want_state[i:i + 2] = [0.7, -0.1]
+    want_hist = np.asarray(obs["history"]).copy()
+    want_hist[:, i:i + 2] = [0.7, -0.1]
+    np.testing.assert_allclose(new["state"], want_state, rtol=1e-6)
+    np.testing.assert_allclose(new["history"], want_hist, rtol=1e-6)
+    assert new["privileged_state"] is obs["privileged_state"]
+
+
+@pytest.fixture(scope="module")
+def biased_episode():
+    """make_evaluator on the real env with a stand-in policy: zero action, and a velocity estimate
+    equal to the command it is shown (x from o_t, y from the oldest history row) plus a bias b.
+    Then v̂ − c = b − k_i·I, so I_n = (b / k_i)(1 − (1 − k_i Δt)^n) after settling: the shown
+    command is c − b (1 − (1 − k_i Δt)^n), whatever the robot does."""
+    from omega.evaluation import make_evaluator
+    from omega.physics.config import EnvConfig, PushConfig
+    from omega.physics.env import OBS_COMMAND_PERIOD, HopperEnv
+
+    env = HopperEnv(EnvConfig(episode_length_s=3.0, push=PushConfig(random_interval_s=0.0)))
+    assert abs(env.config.control_dt - DT) < 1e-9
+    bias = jnp.array([0.1, -0.05], jnp.float32)
+    i = OBS_COMMAND_PERIOD.start
+
+    def policy(params, obs_stats, variant, obs):
+        seen = jnp.stack([obs["state"][i], obs["history"][0, i + 1]])
+        return jnp.zeros(3), jnp.concatenate([seen + bias, jnp.zeros(1)]), jnp.float32(1.0)
+
+    cfg = CommandIntegratorConfig(gain_per_s=2.0, max_correction_mps=1.0, settle_s=0.5)
+    ev = jax.jit(make_evaluator(env, policy, 100, record=True, integrator=cfg))
+    c = jnp.array([0.2, 0.05], jnp.float32)
+    key = jax.random.PRNGKey(0)
+    with_estimate = ev(None, None, jnp.array([1.0, 1.0]), c, jnp.float32(0.4), key)
+    without = ev(None, None, jnp.array([1.0, 0.0]), c, jnp.float32(0.4), key)
+    return cfg, np.asarray(bias), np.asarray(c), with_estimate, without
+
+
+def test_evaluator_shows_the_corrected_command(biased_episode):
+    cfg, b, c, out, _ = biased_episode
+    shown = np.asarray(out["trace"]["policy_command"])  # (100, 2): the command of step k
+    settle = int(round(cfg.settle_s / DT))
+    n = np.clip(np.arange(100) - settle, 0, None)  # integration steps before step k
+    want = c - b[None, :] * (1.0 - (1.0 - cfg.gain_per_s * DT) ** n)[:, None]
+    np.testing.assert_allclose(shown, want, atol=1e-5)
+    alive = np.asarray(out["trace"]["alive"]) > 0
+    mean_corr = (shown - c)[alive].mean(axis=0)  # the zero-action robot may fall: mean over the steps alive
+    np.testing.assert_allclose([out["command_correction_x"], out["command_correction_y"]], mean_corr, atol=1e-5)
+
+
+def test_variant_without_estimate_keeps_the_plain_command(biased_episode):
+    _, _, c, _, out = biased_episode
+    np.testing.assert_allclose(np.asarray(out["trace"]["policy_command"]), np.tile(c, (100, 1)), atol=0)
+    assert float(out["command_correction_x"]) == 0.0
+
+
+@pytest.mark.parametrize("spec", ["abc", "1.0,0.1,1.0,2.0", "0", "1.0,-0.1"])
+def test_malformed_option_is_a_clear_exit(spec):
+    import argparse
+
+    from experiments.common import add_integrator_arg, integrator_from_args
+
+    p = argparse.ArgumentParser()
+    add_integrator_arg(p)
+    with pytest.raises(SystemExit, match="--command-integrator"):
+        integrator_from_args(p.parse_args(["--command-integrator", spec]))
+    assert integrator_from_args(p.parse_args([])) is None
+    assert integrator_from_args(p.parse_args(["--command-integrator", "2,0.1"])) == CommandIntegratorConfig(2.0, 0.1, 1.0)
