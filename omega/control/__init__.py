@@ -1,4 +1,13 @@
-"""Model-based controllers (baselines) that run through the same environment physics as the policy."""
+"""Model-based controllers (baselines) that run through the same environment physics as the policy,
+and the outer integral loop on the velocity command around a learned policy (command_integrator)."""
+
+from omega.control.command_integrator import (
+    CommandIntegratorConfig,
+    corrected_command,
+    integrator_init,
+    integrator_update,
+    with_policy_command,
+)
 
 from omega.control.slip import (
     SlipConfig,
@@ -13,6 +22,7 @@ from omega.control.slip import (
 )
 
 __all__ = [
+    "CommandIntegratorConfig", "corrected_command", "integrator_init", "integrator_update", "with_policy_command",
     "SlipConfig", "SlipState", "make_slip_step", "raibert_foot_offset", "slip_control", "slip_init",
     "slip_step", "slip_substep", "torques_from_foot_force",
 ]
