@@ -97,10 +97,11 @@ def load_policy_or_exit(path: str, run, preset: str, tag: str) -> dict:
 
 def add_integrator_arg(p: argparse.ArgumentParser) -> None:
     """``--command-integrator K_I[,MAX[,SETTLE]]``: evaluate through the outer integral loop on the command."""
-    p.add_argument("--command-integrator", default=None, metavar="K_I[,MAX[,SETTLE]]",
+    p.add_argument("--command-integrator", default=None, metavar="K_I[,MAX[,SETTLE[,BELOW]]]",
                    help="evaluate with an outer integral loop on the velocity command (omega.control.command_integrator; "
                         "not in the paper): the policy is shown c - K_I * integral(v_est - c) dt, the correction bounded "
-                        "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0); errors are still against c")
+                        "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0), per axis only while |v_est - c| <= BELOW m/s "
+                        "(default 0.25; inf: always); errors are still against c")
 
 
 def integrator_from_args(args) -> CommandIntegratorConfig | None:
@@ -109,9 +110,9 @@ def integrator_from_args(args) -> CommandIntegratorConfig | None:
     if spec is None:
         return None
     parts = [x.strip() for x in str(spec).split(",")]
-    names = ("gain_per_s", "max_correction_mps", "settle_s")
+    names = ("gain_per_s", "max_correction_mps", "settle_s", "integrate_below_mps")
     if not 1 <= len(parts) <= len(names):
-        raise SystemExit(f"--command-integrator {spec!r}: expected K_I[,MAX[,SETTLE]], e.g. 1.0 or 1.0,0.15,1.0")
+        raise SystemExit(f"--command-integrator {spec!r}: expected K_I[,MAX[,SETTLE[,BELOW]]], e.g. 1.0 or 1.0,0.15,1.0,0.25")
     try:
         return CommandIntegratorConfig(**{n: float(x) for n, x in zip(names, parts)})
     except ValueError as e:

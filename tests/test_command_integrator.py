@@ -56,12 +56,34 @@ def test_the_bound_saturates_the_correction():
 
 
 def test_update_holds_when_disabled_or_settling():
-    cfg = CommandIntegratorConfig(gain_per_s=1.0, max_correction_mps=0.15, settle_s=1.0)
+    cfg = CommandIntegratorConfig(gain_per_s=1.0, max_correction_mps=0.15, settle_s=1.0, integrate_below_mps=float("inf"))
     i0 = jnp.array([0.01, -0.02], jnp.float32)
     v, c = jnp.array([0.5, 0.5], jnp.float32), jnp.zeros(2, jnp.float32)
     np.testing.assert_array_equal(integrator_update(cfg, i0, v, c, 0.5, DT), i0)  # t < settle_s
     np.testing.assert_array_equal(integrator_update(cfg, i0, v, c, 1.5, DT, enabled=False), i0)
     np.testing.assert_allclose(integrator_update(cfg, i0, v, c, 1.5, DT), i0 + DT * v, rtol=1e-6)
+    gated = CommandIntegratorConfig(gain_per_s=1.0, max_correction_mps=0.15, settle_s=1.0, integrate_below_mps=0.3)
+    v2 = jnp.array([0.5, 0.1], jnp.float32)  # x error above the threshold: x holds, y integrates
+    np.testing.assert_allclose(integrator_update(gated, i0, v2, c, 1.5, DT), [0.01, -0.02 + DT * 0.1], rtol=1e-6)
+
+
+def test_conditional_integration_ignores_a_push():
+    """A push (a short error far above integrate_below_mps) leaves the integral where the steady
+    offset alone puts it; without the condition the push adds its ∫ e dt. 4 s at 50 Hz, settle 1 s,
+    a 0.05 m/s estimate offset throughout, a 0.4 m/s push from 2.0 to 2.5 s."""
+    c = jnp.zeros(2, jnp.float32)
+    offset, push = 0.05, 0.4
+    t = np.arange(200) * DT
+    v = offset + np.where((t >= 2.0 - 1e-9) & (t < 2.5 - 1e-9), push, 0.0)
+    steps_after_settle = int(np.sum(t >= 1.0 - 1e-9))  # 150 steps of integration
+    push_steps = int(np.sum(v > offset + 1e-6))  # 25
+    for below, expect in ((0.25, offset * DT * (steps_after_settle - push_steps)),
+                          (float("inf"), DT * (offset * steps_after_settle + push * push_steps))):
+        cfg = CommandIntegratorConfig(gain_per_s=0.1, max_correction_mps=1.0, settle_s=1.0, integrate_below_mps=below)
+        i = integrator_init()
+        for tk, vk in zip(t, v):
+            i = integrator_update(cfg, i, jnp.array([vk, 0.0], jnp.float32), c, jnp.float32(tk), DT)
+        np.testing.assert_allclose(float(i[0]), expect, rtol=1e-4)
 
 
 @pytest.mark.parametrize("bad", [dict(gain_per_s=0.0), dict(max_correction_mps=-1.0), dict(settle_s=-0.1)])
@@ -133,7 +155,7 @@ def test_variant_without_estimate_keeps_the_plain_command(biased_episode):
     assert float(out["command_correction_x"]) == 0.0
 
 
-@pytest.mark.parametrize("spec", ["abc", "1.0,0.1,1.0,2.0", "0", "1.0,-0.1"])
+@pytest.mark.parametrize("spec", ["abc", "1.0,0.1,1.0,0.2,5", "0", "1.0,-0.1", "1,0.1,1,0"])
 def test_malformed_option_is_a_clear_exit(spec):
     import argparse
 
@@ -145,3 +167,4 @@ def test_malformed_option_is_a_clear_exit(spec):
         integrator_from_args(p.parse_args(["--command-integrator", spec]))
     assert integrator_from_args(p.parse_args([])) is None
     assert integrator_from_args(p.parse_args(["--command-integrator", "2,0.1"])) == CommandIntegratorConfig(2.0, 0.1, 1.0)
+    assert integrator_from_args(p.parse_args(["--command-integrator", "1,0.15,1,0.25"])).integrate_below_mps == 0.25

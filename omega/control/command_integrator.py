@@ -9,10 +9,11 @@ policy inputs are kept: the policy is shown the command
 
     c'_t = c − k_i · I_t,     I_{t+1} = clip(I_t + Δt · (v̂_xy,t − c), ±I_max),   I_max = Δc_max / k_i,
 
-where c is the user's command [m/s, heading (yaw-aligned) frame], v̂ the encoder's explicit
+(per axis, while |v̂ − c| ≤ ``integrate_below_mps``), where c is the user's command [m/s, heading (yaw-aligned) frame], v̂ the encoder's explicit
 velocity estimate (same frame) and Δt the control period. Integration starts after
 ``settle_s`` (the take-off transient from standstill is not an offset), and the correction is
-bounded by ``max_correction_mps`` (anti-windup). Only the command slice of what the policy sees
+bounded by ``max_correction_mps`` (anti-windup); with ``integrate_below_mps`` an axis integrates only
+while its error is small (conditional integration: a push does not wind it up). Only the command slice of what the policy sees
 changes: the environment, its reward and the evaluation's errors keep the user's command.
 
 Everything is pure and jittable; the state is one (2,) array per episode.
@@ -36,11 +37,17 @@ class CommandIntegratorConfig:
     max_correction_mps: bound of |k_i · I| per axis [m/s] (anti-windup; ±0.15 m/s is half the
       training command range's edge, 0.3 m/s).
     settle_s: no integration before this episode time [s] (take-off from standstill).
+    integrate_below_mps: conditional integration [m/s]: an axis integrates only while its error
+      |v̂ − c| is at most this, so a push (a large, short error) does not wind the loop up; inf: always.
+      0.25 m/s is above the per-step error of steady hopping (99th percentile 0.17 m/s, largest 0.19, in
+      the 3.7 s before the paper's push; H = 25 seed 0, randomized robot) and below the push's +0.4 m/s
+      (docs/results.md: with inf the pushes' recovery slows from 1.1 to 1.9 s).
     """
 
     gain_per_s: float = 1.0
     max_correction_mps: float = 0.15
     settle_s: float = 1.0
+    integrate_below_mps: float = 0.25
 
     def __post_init__(self):
         if not self.gain_per_s > 0.0:
@@ -49,6 +56,8 @@ class CommandIntegratorConfig:
             raise ValueError(f"max_correction_mps must be > 0 (got {self.max_correction_mps})")
         if not self.settle_s >= 0.0:
             raise ValueError(f"settle_s must be >= 0 (got {self.settle_s})")
+        if not self.integrate_below_mps > 0.0:
+            raise ValueError(f"integrate_below_mps must be > 0 (got {self.integrate_below_mps}); inf integrates always")
 
 
 def integrator_init() -> jnp.ndarray:
@@ -67,8 +76,10 @@ def integrator_update(config: CommandIntegratorConfig, integral: jnp.ndarray, ve
     estimate v̂_xy (2,) [m/s] the policy produced at that step. ``enabled`` (a traced bool) holds I at
     zero, e.g. for a variant without the explicit estimate (its velocity head is never trained)."""
     bound = config.max_correction_mps / config.gain_per_s
-    stepped = jnp.clip(integral + dt * (velocity_estimate_xy - command), -bound, bound)
+    error = velocity_estimate_xy - command
+    stepped = jnp.clip(integral + dt * error, -bound, bound)
     on = jnp.logical_and(jnp.asarray(enabled), t >= config.settle_s)
+    on = jnp.logical_and(on, jnp.abs(error) <= config.integrate_below_mps)  # per axis (conditional integration)
     return jnp.where(on, stepped, integral)
 
 
