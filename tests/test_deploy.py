@@ -379,7 +379,7 @@ def test_command_integrating_policy_shows_the_corrected_command():
 
     inner = Biased([np.zeros(3)])
     cfg = CommandIntegratorConfig(gain_per_s=2.0, max_correction_mps=1.0, settle_s=0.2)
-    pol = CommandIntegratingPolicy(inner, c, cfg, policy_hz=50.0)
+    pol = CommandIntegratingPolicy(inner, cfg, policy_hz=50.0)  # reads c from the loop's o_t
     q0 = TorqueMappingActions().initial_motor_target()
     loop = DeploymentLoop(pol, FakeBackend([{"q": q0}]), LoopConfig(), command=tuple(c), period=0.4)
     for _ in range(10 * 40):  # 40 policy steps at 10 PD ticks each
@@ -393,4 +393,4 @@ def test_command_integrating_policy_shows_the_corrected_command():
     loop.reset()  # a new episode starts the integral from zero
     assert np.all(pol.integral == 0) and pol.steps == 0
     with pytest.raises(TypeError, match="last_velocity"):
-        CommandIntegratingPolicy(Scripted([np.zeros(3)]), c)
+        CommandIntegratingPolicy(Scripted([np.zeros(3)]))

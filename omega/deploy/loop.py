@@ -606,19 +606,18 @@ class CommandIntegratingPolicy:
     integral loop on its own velocity estimate (:mod:`omega.control.command_integrator`, not in the
     paper; ``python -m experiments.ablation --command-integrator`` measures it in simulation), the
     robot-side twin of ``omega.evaluation.make_evaluator(..., integrator=...)``: the same functions,
-    one step per policy call.
+    one step per policy call. The user's command c is read from each o_t (the loop's ``command``).
 
     Args:
       policy: an ``obs_dict -> raw action`` that keeps its last velocity estimate (3,) [m/s,
         heading frame] in ``last_velocity`` after each call (:class:`CheckpointPolicy` does).
-      command: the user's (v_x, v_y) [m/s], as given to :class:`DeploymentLoop`.
       config: a ``CommandIntegratorConfig`` (default: its defaults).
       policy_hz: calls per second (the loop's ``LoopConfig.policy_hz``).
     ``last_command_shown`` is the command of the last call; ``reset()`` starts a new episode (the
     loop's ``reset`` calls it).
     """
 
-    def __init__(self, policy, command, config=None, policy_hz: float = 50.0):
+    def __init__(self, policy, config=None, policy_hz: float = 50.0):
         from omega.control.command_integrator import CommandIntegratorConfig
         from omega.physics.env import OBS_COMMAND_PERIOD
 
@@ -629,7 +628,6 @@ class CommandIntegratingPolicy:
         if variant is not None and float(np.asarray(variant)[1]) <= 0:
             raise ValueError("this policy's variant has no explicit velocity estimate (latent only): nothing to integrate")
         self.policy, self.config = policy, config or CommandIntegratorConfig()
-        self.command = np.asarray(command, np.float32).reshape(2)
         self.dt = 1.0 / float(policy_hz)
         self._slice = OBS_COMMAND_PERIOD
         self.reset()
@@ -643,19 +641,21 @@ class CommandIntegratingPolicy:
 
         self.integral = np.asarray(integrator_init())
         self.steps = 0
-        self.last_command_shown = self.command.copy()
+        self.last_command_shown: Optional[np.ndarray] = None
 
     def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
         import jax.numpy as jnp
 
         from omega.control.command_integrator import corrected_command, integrator_update, with_policy_command
 
-        shown = corrected_command(self.config, jnp.asarray(self.integral), jnp.asarray(self.command))
+        cmd = slice(self._slice.start, self._slice.start + 2)
+        command = jnp.asarray(np.asarray(obs["state"], np.float32)[cmd])  # the user's, as the loop built o_t
+        shown = corrected_command(self.config, jnp.asarray(self.integral), command)
         view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._slice)
         action = self.policy({k: np.asarray(v) for k, v in view.items()})
         v_est = np.asarray(self.policy.last_velocity, np.float32)[:2]
         self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(v_est),
-                                                     jnp.asarray(self.command), self.steps * self.dt, self.dt))
+                                                     command, self.steps * self.dt, self.dt))
         self.last_command_shown = np.asarray(shown)
         self.steps += 1
         return action
