@@ -429,7 +429,8 @@ def main(argv=None):
              + ("" if integrator is None else
                 f" Evaluated through the outer command integrator (not in the paper; omega.control.command_integrator): "
                 f"k_i = {integrator.gain_per_s} 1/s, correction bounded by {integrator.max_correction_mps} m/s, "
-                f"integrating from {integrator.settle_s} s; errors against the user's command.")]
+                f"integrating from {integrator.settle_s} s, per axis while |v_est - c| <= {integrator.integrate_below_mps} m/s; "
+                "errors against the user's command.")]
     for robot, (_, _, summary, ranking) in tables.items():
         lines += ["", f"## {ROBOT_TITLE[robot]}", "",
                   "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "

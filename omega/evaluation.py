@@ -114,7 +114,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         zero = jnp.float32(0.0)
         init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
                     integral=integrator_init(), correction=jnp.zeros(2, jnp.float32))
-        has_estimate = variant[ESTIMATE] > 0
+        has_estimate = None if integrator is None else variant[ESTIMATE] > 0  # a variant without v̂ keeps c
 
         def body(carry, k):
             s, acc = carry
