@@ -39,7 +39,7 @@ from omega.agents.train import make_trainer  # noqa: E402
 from omega.agents.variants import VARIANTS  # noqa: E402
 from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
-from omega.physics.env import OBS_COMMAND_PERIOD, VEL_MEAN_SIZE  # noqa: E402
+from omega.physics.env import OBS_COMMAND, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
     EVAL_ROBOTS, add_common_args, add_integrator_arg, eval_env, integrator_from_args, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, with_train_settings, write_json,
@@ -141,7 +141,7 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     for (v, seed), g in zip(runs, got):
         have = g["networks"].privileged_size  # as load_policy read it off the saved statistics
         if widen_critic and want - have == VEL_MEAN_SIZE:
-            cmd = slice(OBS_COMMAND_PERIOD.start, OBS_COMMAND_PERIOD.start + VEL_MEAN_SIZE)  # v_x, v_y of o_t
+            cmd = OBS_COMMAND  # v_x, v_y of o_t: the command that v̄ tracks
             st = g["obs_stats"]
             g["params"], g["obs_stats"] = widen_critic_input(g["params"], st, np.asarray(st.mean["state"])[cmd],
                                                              np.asarray(st.std["state"])[cmd])

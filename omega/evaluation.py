@@ -28,7 +28,7 @@ from omega.agents.variants import ESTIMATE
 from omega.control.command_integrator import (
     CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
 )
-from omega.physics.env import OBS_COMMAND_PERIOD
+from omega.physics.env import OBS_COMMAND
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
 
@@ -126,7 +126,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             else:
                 shown = corrected_command(integrator, acc["integral"], command)
                 action, v_est, c_est = policy(params, obs_stats, variant,
-                                              with_policy_command(s.obs, shown, OBS_COMMAND_PERIOD))
+                                              with_policy_command(s.obs, shown, OBS_COMMAND))
                 integral = integrator_update(integrator, acc["integral"], v_est[:2], command, t0, dt, has_estimate)
             s = env.step_no_reset(s, action)
             t = (k + 1).astype(jnp.float32) * dt

@@ -93,12 +93,12 @@ def test_bad_config_is_an_error(bad):
 
 
 def test_policy_view_changes_only_the_command():
-    from omega.physics.env import OBS_COMMAND_PERIOD
+    from omega.physics.env import OBS_COMMAND, OBS_COMMAND_PERIOD
 
     rng = np.random.default_rng(0)
     obs = {"state": jnp.asarray(rng.normal(size=(20,)), jnp.float32),
            "history": jnp.asarray(rng.normal(size=(5, 20)), jnp.float32), "privileged_state": jnp.zeros(3)}
-    new = with_policy_command(obs, jnp.array([0.7, -0.1]), OBS_COMMAND_PERIOD)
+    new = with_policy_command(obs, jnp.array([0.7, -0.1]), OBS_COMMAND)
     i = OBS_COMMAND_PERIOD.start
     want_state = np.asarray(obs["state"]).copy()
     want_state[i:i + 2] = [0.7, -0.1]

@@ -84,12 +84,10 @@ def integrator_update(config: CommandIntegratorConfig, integral: jnp.ndarray, ve
 
 
 def with_policy_command(obs: Dict[str, jnp.ndarray], command: jnp.ndarray, command_slice: slice) -> Dict[str, jnp.ndarray]:
-    """``obs`` with the command part (v_x, v_y of ``command_slice``, the first two entries of the
-    env's OBS_COMMAND_PERIOD) of o_t and of every history row set to ``command`` (2,); the period
-    and every other entry untouched. Only 'state' and 'history' (what the actor and encoder read)
-    change."""
-    cmd = slice(command_slice.start, command_slice.start + 2)
+    """``obs`` with the v_x, v_y entries ``command_slice`` (the env's OBS_COMMAND) of o_t and of every
+    history row set to ``command`` (2,); the period and every other entry untouched. Only 'state' and
+    'history' (what the actor and encoder read) change."""
     out = dict(obs)
-    out["state"] = obs["state"].at[..., cmd].set(command)
-    out["history"] = obs["history"].at[..., :, cmd].set(command)
+    out["state"] = obs["state"].at[..., command_slice].set(command)
+    out["history"] = obs["history"].at[..., :, command_slice].set(command)
     return out

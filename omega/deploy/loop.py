@@ -618,18 +618,19 @@ class CommandIntegratingPolicy:
     """
 
     def __init__(self, policy, config=None, policy_hz: float = 50.0):
+        from omega.agents.variants import ESTIMATE
         from omega.control.command_integrator import CommandIntegratorConfig
-        from omega.physics.env import OBS_COMMAND_PERIOD
+        from omega.physics.env import OBS_COMMAND
 
         if not hasattr(policy, "last_velocity"):
             raise TypeError(f"{type(policy).__name__} keeps no last_velocity: the integrator needs the policy's own "
                             "velocity estimate (use a CheckpointPolicy of a variant with the explicit estimate)")
         variant = getattr(policy, "variant", None)
-        if variant is not None and float(np.asarray(variant)[1]) <= 0:
+        if variant is not None and float(np.asarray(variant)[ESTIMATE]) <= 0:
             raise ValueError("this policy's variant has no explicit velocity estimate (latent only): nothing to integrate")
         self.policy, self.config = policy, config or CommandIntegratorConfig()
         self.dt = 1.0 / float(policy_hz)
-        self._slice = OBS_COMMAND_PERIOD
+        self._command_slice = OBS_COMMAND
         self.reset()
 
     @property
@@ -648,10 +649,9 @@ class CommandIntegratingPolicy:
 
         from omega.control.command_integrator import corrected_command, integrator_update, with_policy_command
 
-        cmd = slice(self._slice.start, self._slice.start + 2)
-        command = jnp.asarray(np.asarray(obs["state"], np.float32)[cmd])  # the user's, as the loop built o_t
+        command = jnp.asarray(np.asarray(obs["state"], np.float32)[self._command_slice])  # the user's, as the loop built o_t
         shown = corrected_command(self.config, jnp.asarray(self.integral), command)
-        view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._slice)
+        view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._command_slice)
         action = self.policy({k: np.asarray(v) for k, v in view.items()})
         v_est = np.asarray(self.policy.last_velocity, np.float32)[:2]
         self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(v_est),

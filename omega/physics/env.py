@@ -43,6 +43,7 @@ from omega.physics.terrain import build_heightfield, height_at
 
 OBS_SIZE = 17
 OBS_COMMAND_PERIOD = slice(11, 14)  # v_x, v_y [m/s], T [s] in o_t (and in the privileged state's o_t part)
+OBS_COMMAND = slice(OBS_COMMAND_PERIOD.start, OBS_COMMAND_PERIOD.start + 2)  # v_x, v_y [m/s] alone
 PRIVILEGED_SIZE = 26  # without EnvConfig.critic_vel_mean (+2 with it): see env.privileged_size
 VEL_MEAN_SIZE = 2  # info["vel_mean"]: v̄_x, v̄_y [m/s, yaw frame]
 ESTIMATOR_TARGET_SIZE = 4
