@@ -41,7 +41,7 @@ from omega.api import POLICIES_FILE, save_policies  # noqa: E402
 from omega.evaluation import make_evaluator, make_policy  # noqa: E402
 from omega.physics.env import OBS_COMMAND, VEL_MEAN_SIZE  # noqa: E402
 from experiments.common import (  # noqa: E402
-    EVAL_ROBOTS, add_common_args, add_integrator_arg, eval_env, integrator_from_args, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
+    EVAL_ROBOTS, add_common_args, add_integrator_arg, eval_env, integrator_from_args, integrator_reference_from_args, init_sweep, load_policy_or_exit, preset_env_from, time_budget_s, make_sweep_chunk, resolve, run_list, run_slice, stack_trees, train_config,
     training_env, with_train_settings, write_json,
 )
 
@@ -53,15 +53,16 @@ CPU_GRID_PERIODS = (0.36, 0.40, 0.48)
 
 
 def evaluate_sweep(trainer, state, preset, speeds, periods, seed: int = 123, overrides=(), robot: str = "randomized",
-                   integrator=None):
+                   integrator=None, integrator_reference: str = "estimate"):
     """Evaluate every run on every (speed, period) cell with ``eval_episodes`` fixed-seed episodes,
     on the ``robot`` of experiments.common.EVAL_ROBOTS (the same episode keys for both robots),
-    through the outer command loop ``integrator`` if given (omega.evaluation.make_evaluator).
+    through the outer command loop ``integrator`` if given, integrating ``integrator_reference``
+    (omega.evaluation.make_evaluator).
     Returns dict of arrays with shape (runs, len(periods), len(speeds), episodes)."""
     env = eval_env(preset, overrides=overrides, robot=robot)
     policy = make_policy(trainer.networks, trainer.config.normalize_observations, trainer.config.obs_clip)
     steps = int(round(preset["eval_seconds"] * env.config.policy_hz))
-    evaluate = make_evaluator(env, policy, steps, integrator=integrator)
+    evaluate = make_evaluator(env, policy, steps, integrator=integrator, integrator_reference=integrator_reference)
     n_ep = preset["eval_episodes"]
     pp, ss = np.meshgrid(np.asarray(periods), np.asarray(speeds), indexing="ij")
     cmd = np.stack([ss, np.zeros_like(ss)], -1).reshape(-1, 2)
@@ -314,6 +315,7 @@ def main(argv=None):
     enable_compilation_cache()
     preset = resolve(a)
     integrator = integrator_from_args(a)
+    integrator_reference = integrator_reference_from_args(a)
     if a.init_from and not Path(a.init_from).is_file():
         raise SystemExit(f"--init-from: no policies file {a.init_from!r}")
     if not a.env_from and not a.single_stage:
@@ -388,7 +390,7 @@ def main(argv=None):
         print(f"[ablation] evaluating {len(runs)} policies on the {robot} robot: {len(speeds)}x{len(periods)} cells x "
               f"{preset['eval_episodes']} episodes", flush=True)
         res = evaluate_sweep(trainer, state, preset, speeds, periods, overrides=final_env, robot=robot,
-                             integrator=integrator)
+                             integrator=integrator, integrator_reference=integrator_reference)
         tables[robot] = tabulate(res, runs, variants, speeds, periods, env.config)
     save_policies(out / POLICIES_FILE, state)
     t_total = time.perf_counter() - t_start
@@ -415,7 +417,8 @@ def main(argv=None):
                                    "calls": len(calls), "preset": preset, "env_overrides": a.env, "env_from": a.env_from,
                                    "iterations_trained": iterations, "env_steps_per_run": env_steps, "init_from": a.init_from,
                                    "device": jax.devices()[0].device_kind,
-                                   "command_integrator": None if integrator is None else dataclasses.asdict(integrator)})
+                                   "command_integrator": None if integrator is None else dataclasses.asdict(integrator),
+                                   "command_integrator_reference": None if integrator is None else integrator_reference})
     lines = [f"# Ablation ({a.preset} preset)", "",
              f"{len(runs)} runs, {preset['num_envs']} envs each, {iterations} PPO iterations ({env_steps / 1e6:.1f} M env steps per run; "
              f"preset budget {preset['num_chunks'] * preset['iterations_per_chunk']}); "
@@ -430,7 +433,9 @@ def main(argv=None):
                 f" Evaluated through the outer command integrator (not in the paper; omega.control.command_integrator): "
                 f"k_i = {integrator.gain_per_s} 1/s, correction bounded by {integrator.max_correction_mps} m/s, "
                 f"integrating from {integrator.settle_s} s, per axis while |v_est - c| <= {integrator.integrate_below_mps} m/s; "
-                "errors against the user's command.")]
+                "errors against the user's command."
+                + (" The loop integrated the simulator's TRUE base velocity (--integrator-reference true), a diagnostic "
+                   "bound that no robot has." if integrator_reference == "true" else ""))]
     for robot, (_, _, summary, ranking) in tables.items():
         lines += ["", f"## {ROBOT_TITLE[robot]}", "",
                   "| variant | ID speed error [m/s] | ID period-mean speed error [m/s] | ID survival | OOD speed error | OOD survival | "

@@ -102,6 +102,11 @@ def add_integrator_arg(p: argparse.ArgumentParser) -> None:
                         "not in the paper): the policy is shown c - K_I * integral(v_est - c) dt, the correction bounded "
                         "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0), per axis only while |v_est - c| <= BELOW m/s "
                         "(default 0.25; inf: always); errors are still against c")
+    p.add_argument("--integrator-reference", default="estimate", choices=("estimate", "odometry", "true"),
+                   help="what the --command-integrator loop integrates: the policy's own velocity estimate (default), "
+                        "leg odometry from the measured motor angles, attitude and contact estimate (omega.control.leg_odometry; "
+                        "both are what a robot has), or the simulator's true base velocity (a diagnostic only: the bound "
+                        "for any better velocity reference)")
 
 
 def integrator_from_args(args) -> CommandIntegratorConfig | None:
@@ -117,6 +122,14 @@ def integrator_from_args(args) -> CommandIntegratorConfig | None:
         return CommandIntegratorConfig(**{n: float(x) for n, x in zip(names, parts)})
     except ValueError as e:
         raise SystemExit(f"--command-integrator {spec!r}: {e}")
+
+
+def integrator_reference_from_args(args) -> str:
+    """--integrator-reference ("estimate" or "true"); "true" without --command-integrator is a SystemExit."""
+    ref = getattr(args, "integrator_reference", "estimate")
+    if ref != "estimate" and getattr(args, "command_integrator", None) is None:
+        raise SystemExit(f"--integrator-reference {ref} needs --command-integrator")
+    return ref
 
 
 def time_budget_s(args) -> float | None:

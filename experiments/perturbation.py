@@ -41,7 +41,7 @@ from omega.evaluation import make_evaluator  # noqa: E402
 from omega.physics.config import EnvConfig, PushConfig  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
 from experiments.common import (  # noqa: E402
-    EVAL_ROBOTS, PRESETS, add_integrator_arg, integrator_from_args, load_policy_or_exit, with_robot, write_json,
+    EVAL_ROBOTS, PRESETS, add_integrator_arg, integrator_from_args, integrator_reference_from_args, load_policy_or_exit, with_robot, write_json,
 )
 
 # The paper's experiment (Simulation Setup): 0.2 m/s forward, T = 0.4 s, +0.4 m/s at 5.7 s.
@@ -155,6 +155,7 @@ def main(argv=None):
     add_integrator_arg(p)
     a = p.parse_args(argv)
     integrator = integrator_from_args(a)
+    reference = integrator_reference_from_args(a)
     if a.trials < 1:
         raise SystemExit("[perturbation] --trials must be >= 1")
     enable_compilation_cache()
@@ -165,7 +166,8 @@ def main(argv=None):
         random_interval_s=0.0, scheduled_time_s=PAPER_PUSH_TIME_S, scheduled_velocity_m_s=(PAPER_PUSH_M_S, 0.0, 0.0))), a.robot))
     policy = info["policy"]
     steps = int(round(a.seconds * env.config.policy_hz))
-    evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True, integrator=integrator), in_axes=(None, None, None, None, None, 0)))
+    evaluate = jax.jit(jax.vmap(make_evaluator(env, policy, steps, record=True, integrator=integrator,
+                                                       integrator_reference=reference), in_axes=(None, None, None, None, None, 0)))
     # The scheduled push is applied along the base's heading (yaw frame), like the command.
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(a.trials)])
     res = evaluate(info["params"], info["obs_stats"], info["variant"], jnp.asarray(PAPER_COMMAND_M_S), jnp.float32(PAPER_PERIOD_S), keys)
@@ -189,7 +191,8 @@ def main(argv=None):
                                            "recovery_hold_s": RECOVERY_HOLD_S, "trials": trials,
                                            "command": PAPER_COMMAND_M_S, "period": PAPER_PERIOD_S, "push_time": PAPER_PUSH_TIME_S,
                                            "push": PAPER_PUSH_M_S, "seconds": a.seconds, "checkpoint": meta,
-                                           "command_integrator": None if integrator is None else dataclasses.asdict(integrator)})
+                                           "command_integrator": None if integrator is None else dataclasses.asdict(integrator),
+                                           "command_integrator_reference": None if integrator is None else reference})
     np.savez(out / "trace.npz", **tr)
     import matplotlib
 
@@ -206,6 +209,8 @@ def main(argv=None):
         ax[1].plot(t, tr["velocity_estimate"][:, i], "--", label=f"estimated v_{c}", color=f"C{i}")
     if integrator is not None:  # what the outer loop showed the policy instead of the 0.2 m/s command
         ax[1].plot(t, tr["policy_command"][:, 0], ":", color="k", label="v_x command shown (integrator)")
+    if "velocity_odometry" in tr:  # the loop's reference with --integrator-reference odometry
+        ax[1].plot(t, tr["velocity_odometry"][:, 0], "-.", color="C0", alpha=0.6, label="leg odometry v_x")
     ax[1].set_ylabel("base velocity [m/s]")
     ax[1].legend(loc="upper right", fontsize=8, ncol=2)
     ax[2].plot(t, tr["contact"], label="contact")

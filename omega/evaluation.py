@@ -28,7 +28,8 @@ from omega.agents.variants import ESTIMATE
 from omega.control.command_integrator import (
     CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
 )
-from omega.physics.env import OBS_COMMAND
+from omega.control.leg_odometry import LegOdometryConfig, odometry_init, odometry_update
+from omega.physics.env import OBS_COMMAND, OBS_MOTOR_POS, OBS_RPY
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
 
@@ -93,19 +94,35 @@ def gait_summary(acc: Dict[str, jnp.ndarray], dt: float) -> Dict[str, jnp.ndarra
     )
 
 
+INTEGRATOR_REFERENCES = ("estimate", "odometry", "true")
+
+
 def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False,
-                   integrator: CommandIntegratorConfig | None = None) -> Callable:
+                   integrator: CommandIntegratorConfig | None = None, integrator_reference: str = "estimate",
+                   odometry: LegOdometryConfig | None = None) -> Callable:
     """Build ``evaluate(params, obs_stats, variant, command (2,), period (), key) -> dict``, one
     episode of ``num_steps`` control steps without auto-reset (vmap it over episodes).
 
     With ``record`` the result also holds per-step traces (time, base velocity, estimate, serial
-    joints, motor torques, contact, phase, clearance, the command the policy was shown).
+    joints, motor torques, contact, phase, clearance, the command the policy was shown, and o_t as
+    measured before the step: ``observation``, the rest after it).
     With ``integrator`` (omega.control.command_integrator) the policy is shown the command
     corrected by the outer integral loop on its own velocity estimate; the errors are still
     measured against ``command``. A variant without the explicit estimate keeps the plain command.
     The result holds ``command_correction_x`` / ``_y``, the mean of c' − c over the steps alive [m/s]
     (0 without the integrator).
+    ``integrator_reference`` is what the loop integrates: "estimate", the policy's own v̂;
+    "odometry", leg odometry from the measured motor angles, attitude and the policy's contact
+    estimate (omega.control.leg_odometry, with ``odometry``'s settings; no integration before its
+    first stance); both are what a robot has. Or "true", the simulator's base velocity at the same
+    step, a diagnostic only: the bound of what any better velocity reference could give the loop.
+    With ``record`` and "odometry" the trace holds ``velocity_odometry`` (2) [m/s, yaw frame].
     """
+    if integrator_reference not in INTEGRATOR_REFERENCES:
+        raise ValueError(f"integrator_reference must be one of {INTEGRATOR_REFERENCES}, got {integrator_reference!r}")
+    use_truth = integrator_reference == "true"
+    use_odometry = integrator_reference == "odometry"
+    odo_cfg = odometry or LegOdometryConfig()
     dt = env.config.control_dt
 
     def evaluate(params, obs_stats, variant, command, period, key):
@@ -113,12 +130,13 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         window = jnp.maximum(jnp.round(period / dt), 1.0)  # control steps per commanded period
         zero = jnp.float32(0.0)
         init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
-                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32))
+                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), odometry=odometry_init(odo_cfg))
         has_estimate = None if integrator is None else variant[ESTIMATE] > 0  # a variant without v̂ keeps c
 
         def body(carry, k):
             s, acc = carry
             t0 = k.astype(jnp.float32) * dt
+            odo, reference = acc["odometry"], jnp.zeros(2, jnp.float32)
             if integrator is None:
                 shown = command
                 action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
@@ -127,7 +145,13 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                 shown = corrected_command(integrator, acc["integral"], command)
                 action, v_est, c_est = policy(params, obs_stats, variant,
                                               with_policy_command(s.obs, shown, OBS_COMMAND))
-                integral = integrator_update(integrator, acc["integral"], v_est[:2], command, t0, dt, has_estimate)
+                reference, usable = (s.info["base_lin_vel"][:2] if use_truth else v_est[:2]), has_estimate  # at t0, yaw frame
+                if use_odometry:
+                    odo, reference, odo_valid = odometry_update(odo_cfg, acc["odometry"], s.obs["state"][OBS_MOTOR_POS],
+                                                                s.obs["state"][OBS_RPY], c_est, dt)
+                    usable = jnp.logical_and(has_estimate, odo_valid)
+                integral = integrator_update(integrator, acc["integral"], reference, command, t0, dt, usable)
+            seen = s.obs["state"]  # o_t of this step, as measured (noise, latency), before the command slice is changed
             s = env.step_no_reset(s, action)
             t = (k + 1).astype(jnp.float32) * dt
             gait = gait_update(acc["gait"], s.info, t)
@@ -140,14 +164,16 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             new = dict(gait=gait, err=acc["err"] + a * err, win_v=jnp.where(closes, 0.0, win_v),
                        win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
                        windows=acc["windows"] + win_ok.astype(jnp.float32),
-                       integral=integral, correction=acc["correction"] + a * (shown - command))
+                       integral=integral, correction=acc["correction"] + a * (shown - command), odometry=odo)
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,
                              q_serial=s.info["q_serial"], q_parallel=s.info["q_parallel"], tau_parallel=s.info["tau_parallel"],
                              contact=s.info["contact"], phase=s.info["phase"], clearance=s.info["foot_clearance"],
                              base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos,
-                             policy_command=shown)
+                             policy_command=shown, observation=seen)
+                if use_odometry:
+                    trace["velocity_odometry"] = reference
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))

@@ -134,11 +134,13 @@ def biased_episode():
     key = jax.random.PRNGKey(0)
     with_estimate = ev(None, None, jnp.array([1.0, 1.0]), c, jnp.float32(0.4), key)
     without = ev(None, None, jnp.array([1.0, 0.0]), c, jnp.float32(0.4), key)
-    return cfg, np.asarray(bias), np.asarray(c), with_estimate, without
+    ev_true = jax.jit(make_evaluator(env, policy, 100, record=True, integrator=cfg, integrator_reference="true"))
+    on_truth = ev_true(None, None, jnp.array([1.0, 1.0]), c, jnp.float32(0.4), key)
+    return cfg, np.asarray(bias), np.asarray(c), with_estimate, without, on_truth
 
 
 def test_evaluator_shows_the_corrected_command(biased_episode):
-    cfg, b, c, out, _ = biased_episode
+    cfg, b, c, out, _, _ = biased_episode
     shown = np.asarray(out["trace"]["policy_command"])  # (100, 2): the command of step k
     settle = int(round(cfg.settle_s / DT))
     n = np.clip(np.arange(100) - settle, 0, None)  # integration steps before step k
@@ -150,9 +152,46 @@ def test_evaluator_shows_the_corrected_command(biased_episode):
 
 
 def test_variant_without_estimate_keeps_the_plain_command(biased_episode):
-    _, _, c, _, out = biased_episode
+    _, _, c, _, out, _ = biased_episode
     np.testing.assert_allclose(np.asarray(out["trace"]["policy_command"]), np.tile(c, (100, 1)), atol=0)
     assert float(out["command_correction_x"]) == 0.0
+
+
+def test_true_reference_integrates_the_simulated_velocity(biased_episode):
+    """With integrator_reference="true" the loop ignores the stand-in's biased v̂ and integrates the
+    simulator's base velocity: the shown command is rebuilt here in numpy from the recorded trace
+    (the velocity before step k is the trace's row k − 1), with the bound, settle time and
+    conditional integration of the config written out again."""
+    cfg, b, c, _, _, out = biased_episode
+    v = np.asarray(out["trace"]["base_lin_vel"])[:, :2]  # after step k, yaw frame
+    settle = int(round(cfg.settle_s / DT))
+    bound = cfg.max_correction_mps / cfg.gain_per_s
+    integral, want = np.zeros(2), []
+    for k in range(100):
+        want.append(c - cfg.gain_per_s * integral)
+        if k >= settle:  # step k integrates the velocity at its start, v after step k − 1
+            e = v[k - 1] - c
+            stepped = np.clip(integral + DT * e, -bound, bound)
+            integral = np.where(np.abs(e) <= cfg.integrate_below_mps, stepped, integral)
+    shown = np.asarray(out["trace"]["policy_command"])
+    np.testing.assert_allclose(shown, np.array(want), atol=1e-5)
+    assert np.abs(shown - c).max() > 1e-3  # the robot moved, so the loop did something to check
+    assert not np.allclose(shown[-1], c - b, atol=1e-2)  # and it is not the estimate's correction
+
+
+def test_true_reference_needs_the_loop_and_a_known_name():
+    import argparse
+
+    from experiments.common import add_integrator_arg, integrator_reference_from_args
+    from omega.evaluation import make_evaluator
+
+    p = argparse.ArgumentParser()
+    add_integrator_arg(p)
+    with pytest.raises(SystemExit, match="needs --command-integrator"):
+        integrator_reference_from_args(p.parse_args(["--integrator-reference", "true"]))
+    assert integrator_reference_from_args(p.parse_args(["--command-integrator", "1", "--integrator-reference", "true"])) == "true"
+    with pytest.raises(ValueError, match="integrator_reference"):
+        make_evaluator(None, None, 10, integrator_reference="gps")
 
 
 @pytest.mark.parametrize("spec", ["abc", "1.0,0.1,1.0,0.2,5", "0", "1.0,-0.1", "1,0.1,1,0"])

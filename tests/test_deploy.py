@@ -394,3 +394,48 @@ def test_command_integrating_policy_shows_the_corrected_command():
     assert np.all(pol.integral == 0) and pol.steps == 0
     with pytest.raises(TypeError, match="last_velocity"):
         CommandIntegratingPolicy(Scripted([np.zeros(3)]))
+
+
+def test_command_integrating_policy_on_leg_odometry():
+    """reference="odometry": the robot's base moves at v over a planted foot (motor angles from the
+    closed-form IK^P, a fixed tilted and yawed attitude), the stand-in policy's own estimate is
+    exactly the command it is shown, so only the odometry can move the loop: I grows by Δt (v − c)
+    per policy step once settled (v in the heading frame), and last_odometry is v."""
+    from omega.control.command_integrator import CommandIntegratorConfig
+    from omega.deploy import CommandIntegratingPolicy
+    from omega.deploy.loop import rpy_to_quat
+    from omega.kin.geometry import DEFAULT_LEG, nominal_foot_depth
+    from omega.kin.parallel import solve_ik
+
+    c, v_w, rpy = np.array([0.2, 0.05]), np.array([0.06, -0.03, 0.0]), np.array([0.02, -0.03, 0.1])
+    cr, sr, cp, sp, cy, sy = np.cos(rpy[0]), np.sin(rpy[0]), np.cos(rpy[1]), np.sin(rpy[1]), np.cos(rpy[2]), np.sin(rpy[2])
+    rot = (np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+           @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]]))
+    foot_w = np.array([0.024, -0.012, -float(nominal_foot_depth(DEFAULT_LEG))])
+    readings = []
+    for tick in range(10 * 40 + 1):
+        q, ws, rng = solve_ik(rot.T @ (foot_w - v_w * tick * FakeBackend.pd_dt), DEFAULT_LEG)
+        assert bool(np.all(ws)) and bool(np.all(rng))
+        readings.append({"q": np.asarray(q, np.float64), "quat": rpy_to_quat(*rpy), "qd": np.zeros(3)})
+
+    class Exact(Scripted):
+        last_velocity, last_contact = np.zeros(3), 1.0
+
+        def __call__(self, obs):
+            a = super().__call__(obs)
+            self.last_velocity = np.array([obs["state"][11], obs["state"][12], 0.0])
+            return a
+
+    inner = Exact([np.zeros(3)])
+    cfg = CommandIntegratorConfig(gain_per_s=2.0, max_correction_mps=1.0, settle_s=0.2)
+    pol = CommandIntegratingPolicy(inner, cfg, policy_hz=50.0, reference="odometry")
+    loop = DeploymentLoop(pol, FakeBackend(readings), LoopConfig(), command=tuple(c), period=0.4)
+    for _ in range(10 * 40):
+        loop.tick()
+    v_yaw = np.array([cy * v_w[0] + sy * v_w[1], -sy * v_w[0] + cy * v_w[1]])
+    np.testing.assert_allclose(pol.last_odometry, v_yaw, atol=2e-3)
+    seen = np.array([o["state"][11:13] for o in inner.seen])
+    n = np.clip(np.arange(40) - 10, 0, None)
+    np.testing.assert_allclose(seen, c - 2.0 * 0.02 * n[:, None] * (v_yaw - c)[None], atol=2e-3)
+    with pytest.raises(ValueError, match="true velocity"):
+        CommandIntegratingPolicy(inner, reference="true")

@@ -613,11 +613,17 @@ class CommandIntegratingPolicy:
         heading frame] in ``last_velocity`` after each call (:class:`CheckpointPolicy` does).
       config: a ``CommandIntegratorConfig`` (default: its defaults).
       policy_hz: calls per second (the loop's ``LoopConfig.policy_hz``).
-    ``last_command_shown`` is the command of the last call; ``reset()`` starts a new episode (the
-    loop's ``reset`` calls it).
+      reference: what the loop integrates: "estimate", the policy's v̂, or "odometry", leg odometry
+        from o_t's measured motor angles and attitude and the policy's ``last_contact``
+        (:mod:`omega.control.leg_odometry`; no integration before the first stance).
+      odometry: its ``LegOdometryConfig`` (default: its defaults).
+    ``last_command_shown`` is the command of the last call (``last_odometry`` the odometry's
+    velocity [m/s, heading frame], or None); ``reset()`` starts a new episode (the loop's ``reset`` calls it).
     """
 
-    def __init__(self, policy, config=None, policy_hz: float = 50.0):
+    REFERENCES = ("estimate", "odometry")
+
+    def __init__(self, policy, config=None, policy_hz: float = 50.0, reference: str = "estimate", odometry=None):
         from omega.agents.variants import ESTIMATE
         from omega.control.command_integrator import CommandIntegratorConfig
         from omega.physics.env import OBS_COMMAND
@@ -628,7 +634,14 @@ class CommandIntegratingPolicy:
         variant = getattr(policy, "variant", None)
         if variant is not None and float(np.asarray(variant)[ESTIMATE]) <= 0:
             raise ValueError("this policy's variant has no explicit velocity estimate (latent only): nothing to integrate")
+        from omega.control.leg_odometry import LegOdometryConfig
+
+        if reference not in self.REFERENCES:
+            raise ValueError(f"reference must be one of {self.REFERENCES} (a robot has no true velocity), got {reference!r}")
+        if reference == "odometry" and not hasattr(policy, "last_contact"):
+            raise TypeError(f"{type(policy).__name__} keeps no last_contact: the odometry needs the policy's contact estimate")
         self.policy, self.config = policy, config or CommandIntegratorConfig()
+        self.reference, self.odometry_config = reference, odometry or LegOdometryConfig()
         self.dt = 1.0 / float(policy_hz)
         self._command_slice = OBS_COMMAND
         self.reset()
@@ -640,9 +653,13 @@ class CommandIntegratingPolicy:
     def reset(self) -> None:
         from omega.control.command_integrator import integrator_init
 
+        from omega.control.leg_odometry import odometry_init
+
         self.integral = np.asarray(integrator_init())
+        self.odometry_state = odometry_init(self.odometry_config)
         self.steps = 0
         self.last_command_shown: Optional[np.ndarray] = None
+        self.last_odometry: Optional[np.ndarray] = None
 
     def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
         import jax.numpy as jnp
@@ -653,9 +670,18 @@ class CommandIntegratingPolicy:
         shown = corrected_command(self.config, jnp.asarray(self.integral), command)
         view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._command_slice)
         action = self.policy({k: np.asarray(v) for k, v in view.items()})
-        v_est = np.asarray(self.policy.last_velocity, np.float32)[:2]
-        self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(v_est),
-                                                     command, self.steps * self.dt, self.dt))
+        reference, usable = np.asarray(self.policy.last_velocity, np.float32)[:2], True
+        if self.reference == "odometry":
+            from omega.control.leg_odometry import odometry_update
+            from omega.physics.env import OBS_MOTOR_POS, OBS_RPY
+
+            o_t = jnp.asarray(np.asarray(obs["state"], np.float32))
+            self.odometry_state, v_odo, ok = odometry_update(self.odometry_config, self.odometry_state, o_t[OBS_MOTOR_POS],
+                                                             o_t[OBS_RPY], jnp.float32(self.policy.last_contact), self.dt)
+            reference, usable = np.asarray(v_odo), bool(ok)
+            self.last_odometry = reference
+        self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(reference),
+                                                     command, self.steps * self.dt, self.dt, usable))
         self.last_command_shown = np.asarray(shown)
         self.steps += 1
         return action

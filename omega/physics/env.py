@@ -42,6 +42,8 @@ from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
 
 OBS_SIZE = 17
+OBS_MOTOR_POS = slice(0, 3)  # measured motor angles q^P [rad] in o_t
+OBS_RPY = slice(3, 6)  # measured base roll, pitch, yaw [rad] in o_t
 OBS_COMMAND_PERIOD = slice(11, 14)  # v_x, v_y [m/s], T [s] in o_t (and in the privileged state's o_t part)
 OBS_COMMAND = slice(OBS_COMMAND_PERIOD.start, OBS_COMMAND_PERIOD.start + 2)  # v_x, v_y [m/s] alone
 PRIVILEGED_SIZE = 26  # without EnvConfig.critic_vel_mean (+2 with it): see env.privileged_size

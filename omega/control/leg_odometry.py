@@ -1,0 +1,110 @@
+"""Leg odometry: the base's horizontal velocity from the motor angles and the IMU (not in the paper).
+
+While the foot is planted it does not move, so the base moves opposite to the foot as seen from
+the base: with F = R(roll, pitch, yaw) · FK^P(q^P) the foot relative to the base [m, world-
+orientation frame, origin at the hip],
+
+    v_base,xy ≈ −(F_k − F_{k−j})_xy / (j Δt)
+
+over the last j ≤ ``stance_window_steps`` control steps of the current stance (a mean over j
+steps: the sensor noise of the measured angles enters once per window, not once per step). In
+flight the horizontal velocity is ballistic, so the last stance value is held. The result is
+rotated into the yaw frame of the newest measurement (the frame of the command and of the
+encoder's estimate v̂).
+
+Why (docs/results.md, "Leg odometry as the loop's reference"): the outer integral loop of
+:mod:`omega.control.command_integrator` drives its reference to the command, so a per-episode bias
+of the reference stays as a speed offset. The learned estimate v̂ is such a reference; this one is
+built from kinematics only (the nominal leg of omega_robot.md, the measured angles), so the
+randomized dynamics (masses, CoM, gains, friction) do not bias it. What does: slip of the foot,
+the ±1 % leg-length tolerance, and a stance the contact estimate gets wrong.
+
+Inputs are what the robot measures and what o_t holds (``omega.physics.env.OBS_MOTOR_POS`` and
+``OBS_RPY``) plus the encoder's contact estimate; everything is pure and jittable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+from flax import struct
+
+from omega.kin.geometry import DEFAULT_LEG, ParallelLeg
+from omega.kin.parallel import fk_unchecked
+
+
+@dataclasses.dataclass(frozen=True)
+class LegOdometryConfig:
+    """Settings of the odometry (chosen; the leg is the robot's nominal geometry).
+
+    stance_window_steps: the most control steps j one estimate spans inside a stance (4 = 80 ms at
+      50 Hz; chosen on recorded episodes of the preset's policies: the per-episode bias was lowest
+      at 3–4 on both robots, docs/results.md).
+    contact_threshold: the contact estimate above which the foot counts as planted.
+    leg: the parallel leg whose FK^P turns motor angles into the foot position (the nominal one:
+      the robot's own lengths are not known to it).
+    """
+
+    stance_window_steps: int = 4
+    contact_threshold: float = 0.5
+    leg: ParallelLeg = DEFAULT_LEG
+
+    def __post_init__(self):
+        if int(self.stance_window_steps) != self.stance_window_steps or self.stance_window_steps < 1:
+            raise ValueError(f"stance_window_steps must be an integer >= 1, got {self.stance_window_steps}")
+        if not 0.0 < self.contact_threshold < 1.0:
+            raise ValueError(f"contact_threshold must be in (0, 1), got {self.contact_threshold}")
+
+
+@struct.dataclass
+class OdometryState:
+    """foot: the last W + 1 foot vectors F [m, world orientation], newest first; planted: whether
+    the foot was planted (and FK^P assembled) at each; held: the last estimate [m/s, world frame
+    xy]; valid: whether any stance has given an estimate yet."""
+
+    foot: jnp.ndarray
+    planted: jnp.ndarray
+    held: jnp.ndarray
+    valid: jnp.ndarray
+
+
+def rpy_matrix(rpy: jnp.ndarray) -> jnp.ndarray:
+    """R = R_z(yaw) R_y(pitch) R_x(roll) (3, 3), body → world, for rpy (3,) [rad] (the env's convention)."""
+    r, p, y = rpy[0], rpy[1], rpy[2]
+    cr, sr, cp, sp, cy, sy = jnp.cos(r), jnp.sin(r), jnp.cos(p), jnp.sin(p), jnp.cos(y), jnp.sin(y)
+    return jnp.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def odometry_init(config: LegOdometryConfig) -> OdometryState:
+    """The state before the first measurement: no foot seen, no estimate."""
+    w = int(config.stance_window_steps) + 1
+    return OdometryState(foot=jnp.zeros((w, 3), jnp.float32), planted=jnp.zeros((w,), bool),
+                         held=jnp.zeros((2,), jnp.float32), valid=jnp.asarray(False))
+
+
+def odometry_update(config: LegOdometryConfig, state: OdometryState, motor_angles: jnp.ndarray, rpy: jnp.ndarray,
+                    contact_estimate: jnp.ndarray, dt: float):
+    """One control step. ``motor_angles`` q^P (3,) [rad] and ``rpy`` (3,) [rad] as measured,
+    ``contact_estimate`` the encoder's contact output (planted above ``contact_threshold``), ``dt``
+    the control period [s]. Returns ``(state, v_xy, valid)``: the base velocity (2,) [m/s, yaw
+    frame of this measurement] and whether it is an estimate yet (False until the first two planted
+    steps: v_xy is then 0)."""
+    f, assembles = fk_unchecked(motor_angles, config.leg)
+    foot_now = rpy_matrix(rpy) @ f
+    planted_now = (contact_estimate > config.contact_threshold) & assembles & jnp.all(jnp.isfinite(foot_now))
+    foot = jnp.concatenate([jnp.where(planted_now, foot_now, 0.0)[None], state.foot[:-1]])
+    planted = jnp.concatenate([planted_now[None], state.planted[:-1]])
+    span = jnp.sum(jnp.cumprod(planted.astype(jnp.int32))) - 1  # planted steps back from now, at most W
+    j = jnp.maximum(span, 1)
+    v_world = -(foot[0, :2] - foot[j, :2]) / (j.astype(jnp.float32) * dt)
+    fresh = span >= 1
+    held = jnp.where(fresh, v_world, state.held)
+    cy, sy = jnp.cos(rpy[2]), jnp.sin(rpy[2])
+    v_yaw = jnp.array([cy * held[0] + sy * held[1], -sy * held[0] + cy * held[1]])
+    valid = state.valid | fresh
+    return OdometryState(foot=foot, planted=planted, held=held, valid=valid), v_yaw, valid
