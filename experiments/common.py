@@ -102,10 +102,10 @@ def add_integrator_arg(p: argparse.ArgumentParser) -> None:
                         "not in the paper): the policy is shown c - K_I * integral(v_est - c) dt, the correction bounded "
                         "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0), per axis only while |v_est - c| <= BELOW m/s "
                         "(default 0.25; inf: always); errors are still against c")
-    p.add_argument("--integrator-reference", default="estimate", choices=("estimate", "odometry", "true"),
+    p.add_argument("--integrator-reference", default="estimate", choices=("estimate", "odometry", "blend", "true"),
                    help="what the --command-integrator loop integrates: the policy's own velocity estimate (default), "
-                        "leg odometry from the measured motor angles, attitude and contact estimate (omega.control.leg_odometry; "
-                        "both are what a robot has), or the simulator's true base velocity (a diagnostic only: the bound "
+                        "leg odometry from the measured motor angles, attitude and contact estimate (omega.control.leg_odometry), "
+                        "or blend: the estimate less its slow offset from the odometry (all three are what a robot has), or the simulator's true base velocity (a diagnostic only: the bound "
                         "for any better velocity reference)")
 
 

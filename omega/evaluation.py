@@ -28,7 +28,7 @@ from omega.agents.variants import ESTIMATE
 from omega.control.command_integrator import (
     CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
 )
-from omega.control.leg_odometry import LegOdometryConfig, odometry_init, odometry_update
+from omega.control.leg_odometry import LegOdometryConfig, blend_update, odometry_init, odometry_update
 from omega.physics.env import OBS_COMMAND, OBS_MOTOR_POS, OBS_RPY
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
@@ -94,7 +94,7 @@ def gait_summary(acc: Dict[str, jnp.ndarray], dt: float) -> Dict[str, jnp.ndarra
     )
 
 
-INTEGRATOR_REFERENCES = ("estimate", "odometry", "true")
+INTEGRATOR_REFERENCES = ("estimate", "odometry", "blend", "true")
 
 
 def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False,
@@ -114,14 +114,17 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
     ``integrator_reference`` is what the loop integrates: "estimate", the policy's own v̂;
     "odometry", leg odometry from the measured motor angles, attitude and the policy's contact
     estimate (omega.control.leg_odometry, with ``odometry``'s settings; no integration before its
-    first stance); both are what a robot has. Or "true", the simulator's base velocity at the same
+    first stance); "blend", v̂ less its slow offset from the odometry (leg_odometry.blend_update);
+    all three are what a robot has. Or "true", the simulator's base velocity at the same
     step, a diagnostic only: the bound of what any better velocity reference could give the loop.
-    With ``record`` and "odometry" the trace holds ``velocity_odometry`` (2) [m/s, yaw frame].
+    With ``record`` and "odometry" or "blend" the trace holds ``velocity_odometry`` (2) [m/s, yaw
+    frame], the loop's reference (the odometry itself, or v̂ − b).
     """
     if integrator_reference not in INTEGRATOR_REFERENCES:
         raise ValueError(f"integrator_reference must be one of {INTEGRATOR_REFERENCES}, got {integrator_reference!r}")
     use_truth = integrator_reference == "true"
-    use_odometry = integrator_reference == "odometry"
+    use_odometry = integrator_reference in ("odometry", "blend")
+    use_blend = integrator_reference == "blend"
     odo_cfg = odometry or LegOdometryConfig()
     dt = env.config.control_dt
 
@@ -130,13 +133,14 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         window = jnp.maximum(jnp.round(period / dt), 1.0)  # control steps per commanded period
         zero = jnp.float32(0.0)
         init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
-                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), odometry=odometry_init(odo_cfg))
+                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), odometry=odometry_init(odo_cfg),
+                    blend_bias=jnp.zeros(2, jnp.float32))
         has_estimate = None if integrator is None else variant[ESTIMATE] > 0  # a variant without v̂ keeps c
 
         def body(carry, k):
             s, acc = carry
             t0 = k.astype(jnp.float32) * dt
-            odo, reference = acc["odometry"], jnp.zeros(2, jnp.float32)
+            odo, reference, bias = acc["odometry"], jnp.zeros(2, jnp.float32), acc["blend_bias"]
             if integrator is None:
                 shown = command
                 action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
@@ -149,7 +153,10 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                 if use_odometry:
                     odo, reference, odo_valid = odometry_update(odo_cfg, acc["odometry"], s.obs["state"][OBS_MOTOR_POS],
                                                                 s.obs["state"][OBS_RPY], c_est, dt)
-                    usable = jnp.logical_and(has_estimate, odo_valid)
+                    if use_blend:  # v̂ − b is a reference from the first step on
+                        bias, reference = blend_update(odo_cfg, bias, v_est[:2], reference, odo_valid, dt)
+                    else:
+                        usable = jnp.logical_and(has_estimate, odo_valid)
                 integral = integrator_update(integrator, acc["integral"], reference, command, t0, dt, usable)
             seen = s.obs["state"]  # o_t of this step, as measured (noise, latency), before the command slice is changed
             s = env.step_no_reset(s, action)
@@ -164,7 +171,8 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             new = dict(gait=gait, err=acc["err"] + a * err, win_v=jnp.where(closes, 0.0, win_v),
                        win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
                        windows=acc["windows"] + win_ok.astype(jnp.float32),
-                       integral=integral, correction=acc["correction"] + a * (shown - command), odometry=odo)
+                       integral=integral, correction=acc["correction"] + a * (shown - command), odometry=odo,
+                       blend_bias=bias)
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,

@@ -439,3 +439,16 @@ def test_command_integrating_policy_on_leg_odometry():
     np.testing.assert_allclose(seen, c - 2.0 * 0.02 * n[:, None] * (v_yaw - c)[None], atol=2e-3)
     with pytest.raises(ValueError, match="true velocity"):
         CommandIntegratingPolicy(inner, reference="true")
+
+    # reference="blend": the bias follows v̂ − v_odo (v̂ = the command shown) from the first valid odometry step on
+    inner = Exact([np.zeros(3)])
+    pol = CommandIntegratingPolicy(inner, cfg, policy_hz=50.0, reference="blend")
+    loop = DeploymentLoop(pol, FakeBackend(readings), LoopConfig(), command=tuple(c), period=0.4)
+    for _ in range(10 * 40):
+        loop.tick()
+    shown = np.array([o["state"][11:13] for o in inner.seen])
+    b, tau = np.zeros(2), pol.odometry_config.bias_time_constant_s
+    for k in range(1, 40):  # step 0 has one measurement, no odometry yet
+        b = b + 0.02 / tau * ((shown[k] - v_yaw) - b)
+    np.testing.assert_allclose(pol.blend_bias, b, atol=2e-3)
+    assert np.abs(b).max() > 0.02

@@ -151,3 +151,26 @@ def test_loop_integrates_the_odometry(hopping_episode):
             integral = np.where(np.abs(e) <= cfg.integrate_below_mps, np.clip(integral + DT * e, -bound, bound), integral)
     np.testing.assert_allclose(tr["policy_command"], np.array(want), atol=1e-5)
     assert np.abs(tr["policy_command"] - c).max() > 1e-3
+
+
+def test_blend_removes_a_steady_offset_of_the_estimate_with_its_time_constant():
+    """blend_update with v̂ = v + d and an exact odometry v: the bias follows the first-order step
+    b_n = d (1 − (1 − Δt/τ)^n), so the reference v̂ − b tends to v; it holds while the odometry is
+    not valid, and a fast change of v̂ (a push) passes through at once."""
+    from omega.control.leg_odometry import blend_update
+
+    cfg = LegOdometryConfig(bias_time_constant_s=0.5)
+    d, v = np.array([0.05, -0.02]), np.array([0.2, 0.0])
+    bias, refs = jnp.zeros(2), []
+    for k in range(100):
+        valid = k >= 10
+        bias, ref = blend_update(cfg, bias, jnp.asarray(v + d, jnp.float32), jnp.asarray(v, jnp.float32), valid, DT)
+        refs.append(np.asarray(ref))
+    refs = np.array(refs)
+    np.testing.assert_allclose(refs[:11], np.tile(v + d, (11, 1)), atol=1e-6)  # nothing learnt before the odometry is valid
+    n = np.arange(100) - 10
+    want = v + d * (1.0 - DT / 0.5) ** np.clip(n, 0, None)[:, None]
+    np.testing.assert_allclose(refs, want, atol=1e-5)
+    kick = np.array([0.4, 0.0])
+    _, ref = blend_update(cfg, bias, jnp.asarray(v + d + kick, jnp.float32), jnp.asarray(v, jnp.float32), True, DT)
+    np.testing.assert_allclose(np.asarray(ref), v + kick + d * (1.0 - DT / 0.5) ** 90, atol=1e-5)  # the whole kick, at once

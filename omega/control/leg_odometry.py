@@ -44,17 +44,23 @@ class LegOdometryConfig:
     contact_threshold: the contact estimate above which the foot counts as planted.
     leg: the parallel leg whose FK^P turns motor angles into the foot position (the nominal one:
       the robot's own lengths are not known to it).
+    bias_time_constant_s: the time constant τ [s] of :func:`blend_update`, which takes only the slow part of
+      the odometry (a bias of v̂) and v̂'s fast part (2 s, several hops: chosen on the same recorded episodes,
+      where 2–4 s gave the same bias and scatter).
     """
 
     stance_window_steps: int = 4
     contact_threshold: float = 0.5
     leg: ParallelLeg = DEFAULT_LEG
+    bias_time_constant_s: float = 2.0
 
     def __post_init__(self):
         if int(self.stance_window_steps) != self.stance_window_steps or self.stance_window_steps < 1:
             raise ValueError(f"stance_window_steps must be an integer >= 1, got {self.stance_window_steps}")
         if not 0.0 < self.contact_threshold < 1.0:
             raise ValueError(f"contact_threshold must be in (0, 1), got {self.contact_threshold}")
+        if not self.bias_time_constant_s > 0.0:
+            raise ValueError(f"bias_time_constant_s must be > 0, got {self.bias_time_constant_s}")
 
 
 @struct.dataclass
@@ -108,3 +114,16 @@ def odometry_update(config: LegOdometryConfig, state: OdometryState, motor_angle
     v_yaw = jnp.array([cy * held[0] + sy * held[1], -sy * held[0] + cy * held[1]])
     valid = state.valid | fresh
     return OdometryState(foot=foot, planted=planted, held=held, valid=valid), v_yaw, valid
+
+
+def blend_update(config: LegOdometryConfig, bias: jnp.ndarray, velocity_estimate_xy: jnp.ndarray,
+                 odometry_xy: jnp.ndarray, odometry_valid: jnp.ndarray, dt: float):
+    """A complementary filter of v̂ and the odometry: the reference is v̂ − b, where the bias b (2,)
+    [m/s] follows v̂ − v_odo with the time constant τ = ``bias_time_constant_s``,
+    b ← b + (Δt/τ)((v̂ − v_odo) − b), while the odometry is valid (held before). Fast changes (a push)
+    come through v̂, which is smooth; the odometry only removes v̂'s slow offset, so its own noise
+    and the scatter of a held flight value are averaged over τ. Returns ``(bias, reference)``, the
+    reference from the bias before this step's update."""
+    reference = velocity_estimate_xy - bias
+    stepped = bias + (dt / config.bias_time_constant_s) * ((velocity_estimate_xy - odometry_xy) - bias)
+    return jnp.where(odometry_valid, stepped, bias), reference

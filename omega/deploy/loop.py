@@ -613,15 +613,16 @@ class CommandIntegratingPolicy:
         heading frame] in ``last_velocity`` after each call (:class:`CheckpointPolicy` does).
       config: a ``CommandIntegratorConfig`` (default: its defaults).
       policy_hz: calls per second (the loop's ``LoopConfig.policy_hz``).
-      reference: what the loop integrates: "estimate", the policy's v̂, or "odometry", leg odometry
+      reference: what the loop integrates: "estimate", the policy's v̂; "odometry", leg odometry
         from o_t's measured motor angles and attitude and the policy's ``last_contact``
-        (:mod:`omega.control.leg_odometry`; no integration before the first stance).
+        (:mod:`omega.control.leg_odometry`; no integration before the first stance); or "blend",
+        v̂ less its slow offset from the odometry (``leg_odometry.blend_update``).
       odometry: its ``LegOdometryConfig`` (default: its defaults).
     ``last_command_shown`` is the command of the last call (``last_odometry`` the odometry's
     velocity [m/s, heading frame], or None); ``reset()`` starts a new episode (the loop's ``reset`` calls it).
     """
 
-    REFERENCES = ("estimate", "odometry")
+    REFERENCES = ("estimate", "odometry", "blend")
 
     def __init__(self, policy, config=None, policy_hz: float = 50.0, reference: str = "estimate", odometry=None):
         from omega.agents.variants import ESTIMATE
@@ -638,7 +639,7 @@ class CommandIntegratingPolicy:
 
         if reference not in self.REFERENCES:
             raise ValueError(f"reference must be one of {self.REFERENCES} (a robot has no true velocity), got {reference!r}")
-        if reference == "odometry" and not hasattr(policy, "last_contact"):
+        if reference != "estimate" and not hasattr(policy, "last_contact"):
             raise TypeError(f"{type(policy).__name__} keeps no last_contact: the odometry needs the policy's contact estimate")
         self.policy, self.config = policy, config or CommandIntegratorConfig()
         self.reference, self.odometry_config = reference, odometry or LegOdometryConfig()
@@ -657,6 +658,7 @@ class CommandIntegratingPolicy:
 
         self.integral = np.asarray(integrator_init())
         self.odometry_state = odometry_init(self.odometry_config)
+        self.blend_bias = np.zeros(2, np.float32)
         self.steps = 0
         self.last_command_shown: Optional[np.ndarray] = None
         self.last_odometry: Optional[np.ndarray] = None
@@ -671,15 +673,19 @@ class CommandIntegratingPolicy:
         view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._command_slice)
         action = self.policy({k: np.asarray(v) for k, v in view.items()})
         reference, usable = np.asarray(self.policy.last_velocity, np.float32)[:2], True
-        if self.reference == "odometry":
-            from omega.control.leg_odometry import odometry_update
+        if self.reference != "estimate":
+            from omega.control.leg_odometry import blend_update, odometry_update
             from omega.physics.env import OBS_MOTOR_POS, OBS_RPY
 
             o_t = jnp.asarray(np.asarray(obs["state"], np.float32))
             self.odometry_state, v_odo, ok = odometry_update(self.odometry_config, self.odometry_state, o_t[OBS_MOTOR_POS],
                                                              o_t[OBS_RPY], jnp.float32(self.policy.last_contact), self.dt)
-            reference, usable = np.asarray(v_odo), bool(ok)
-            self.last_odometry = reference
+            self.last_odometry = np.asarray(v_odo)
+            if self.reference == "blend":
+                bias, ref = blend_update(self.odometry_config, jnp.asarray(self.blend_bias), jnp.asarray(reference), v_odo, ok, self.dt)
+                self.blend_bias, reference = np.asarray(bias), np.asarray(ref)
+            else:
+                reference, usable = np.asarray(v_odo), bool(ok)
         self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(reference),
                                                      command, self.steps * self.dt, self.dt, usable))
         self.last_command_shown = np.asarray(shown)
