@@ -28,7 +28,7 @@ from omega.agents.variants import ESTIMATE
 from omega.control.command_integrator import (
     CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
 )
-from omega.control.leg_odometry import LegOdometryConfig, blend_update, odometry_init, odometry_update
+from omega.control.leg_odometry import LegOdometryConfig, blend_init, blend_update, odometry_init, odometry_update
 from omega.physics.env import OBS_COMMAND, OBS_MOTOR_POS, OBS_RPY
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
@@ -134,13 +134,13 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         zero = jnp.float32(0.0)
         init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
                     integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), odometry=odometry_init(odo_cfg),
-                    blend_bias=jnp.zeros(2, jnp.float32))
+                    blend=blend_init())
         has_estimate = None if integrator is None else variant[ESTIMATE] > 0  # a variant without v̂ keeps c
 
         def body(carry, k):
             s, acc = carry
             t0 = k.astype(jnp.float32) * dt
-            odo, reference, bias = acc["odometry"], jnp.zeros(2, jnp.float32), acc["blend_bias"]
+            odo, reference, blend = acc["odometry"], jnp.zeros(2, jnp.float32), acc["blend"]
             if integrator is None:
                 shown = command
                 action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
@@ -154,7 +154,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                     odo, reference, odo_valid = odometry_update(odo_cfg, acc["odometry"], s.obs["state"][OBS_MOTOR_POS],
                                                                 s.obs["state"][OBS_RPY], c_est, dt)
                     if use_blend:  # v̂ − b is a reference from the first step on
-                        bias, reference = blend_update(odo_cfg, bias, v_est[:2], reference, odo_valid, dt)
+                        blend, reference = blend_update(odo_cfg, blend, v_est[:2], reference, odo_valid, command, dt)
                     else:
                         usable = jnp.logical_and(has_estimate, odo_valid)
                 integral = integrator_update(integrator, acc["integral"], reference, command, t0, dt, usable)
@@ -172,7 +172,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                        win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
                        windows=acc["windows"] + win_ok.astype(jnp.float32),
                        integral=integral, correction=acc["correction"] + a * (shown - command), odometry=odo,
-                       blend_bias=bias)
+                       blend=blend)
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,

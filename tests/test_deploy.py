@@ -450,5 +450,5 @@ def test_command_integrating_policy_on_leg_odometry():
     b, tau = np.zeros(2), pol.odometry_config.bias_time_constant_s
     for k in range(1, 40):  # step 0 has one measurement, no odometry yet
         b = b + 0.02 / tau * ((shown[k] - v_yaw) - b)
-    np.testing.assert_allclose(pol.blend_bias, b, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(pol.blend_state.bias), b, atol=2e-3)
     assert np.abs(b).max() > 0.02

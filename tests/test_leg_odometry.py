@@ -153,24 +153,34 @@ def test_loop_integrates_the_odometry(hopping_episode):
     assert np.abs(tr["policy_command"] - c).max() > 1e-3
 
 
-def test_blend_removes_a_steady_offset_of_the_estimate_with_its_time_constant():
-    """blend_update with v̂ = v + d and an exact odometry v: the bias follows the first-order step
-    b_n = d (1 − (1 − Δt/τ)^n), so the reference v̂ − b tends to v; it holds while the odometry is
-    not valid, and a fast change of v̂ (a push) passes through at once."""
-    from omega.control.leg_odometry import blend_update
+def test_blend_removes_a_steady_offset_of_the_estimate_and_holds_through_a_push():
+    """blend_update with v̂ = v + d and an exact odometry v, commanded v: the bias follows the
+    first-order step b_n = d (1 − (1 − Δt/τ)^n), so the reference v̂ − b tends to v; nothing is
+    learnt while the odometry is not valid. A push (v̂ 0.4 m/s off the command) passes through at
+    once, and b is held through it and for bias_freeze_s after it, then learns again."""
+    from omega.control.leg_odometry import blend_init, blend_update
 
-    cfg = LegOdometryConfig(bias_time_constant_s=0.5)
+    cfg = LegOdometryConfig(bias_time_constant_s=0.5, bias_freeze_s=0.4)
     d, v = np.array([0.05, -0.02]), np.array([0.2, 0.0])
-    bias, refs = jnp.zeros(2), []
+    state, refs = blend_init(), []
     for k in range(100):
-        valid = k >= 10
-        bias, ref = blend_update(cfg, bias, jnp.asarray(v + d, jnp.float32), jnp.asarray(v, jnp.float32), valid, DT)
+        state, ref = blend_update(cfg, state, jnp.asarray(v + d, jnp.float32), jnp.asarray(v, jnp.float32), k >= 10,
+                                  jnp.asarray(v, jnp.float32), DT)
         refs.append(np.asarray(ref))
     refs = np.array(refs)
     np.testing.assert_allclose(refs[:11], np.tile(v + d, (11, 1)), atol=1e-6)  # nothing learnt before the odometry is valid
-    n = np.arange(100) - 10
-    want = v + d * (1.0 - DT / 0.5) ** np.clip(n, 0, None)[:, None]
-    np.testing.assert_allclose(refs, want, atol=1e-5)
-    kick = np.array([0.4, 0.0])
-    _, ref = blend_update(cfg, bias, jnp.asarray(v + d + kick, jnp.float32), jnp.asarray(v, jnp.float32), True, DT)
-    np.testing.assert_allclose(np.asarray(ref), v + kick + d * (1.0 - DT / 0.5) ** 90, atol=1e-5)  # the whole kick, at once
+    n = np.clip(np.arange(100) - 10, 0, None)
+    np.testing.assert_allclose(refs, v + d * (1.0 - DT / 0.5) ** n[:, None], atol=1e-5)
+    b0 = np.asarray(state.bias)
+    kick, odo_kick = np.array([0.4, 0.0]), np.array([0.6, 0.0])  # v̂ lags the odometry during the push
+    for k in range(5):  # 0.1 s of push
+        state, ref = blend_update(cfg, state, jnp.asarray(v + d + kick, jnp.float32), jnp.asarray(v + odo_kick, jnp.float32),
+                                  True, jnp.asarray(v, jnp.float32), DT)
+        np.testing.assert_allclose(np.asarray(ref), v + d + kick - b0, atol=1e-6)  # the whole push, at once
+    np.testing.assert_allclose(np.asarray(state.bias), b0, atol=0)  # not learnt from the push
+    for k in range(25):  # after it: held for 0.4 s, then learning again
+        before = np.asarray(state.bias)
+        state, _ = blend_update(cfg, state, jnp.asarray(v + d, jnp.float32), jnp.asarray(v, jnp.float32), True,
+                                jnp.asarray(v, jnp.float32), DT)
+        if k < 19 or k >= 20:  # held for 0.4 s (the 20th step counts down to 0 and learns, to rounding)
+            assert np.array_equal(np.asarray(state.bias), before) == (k < 19), k

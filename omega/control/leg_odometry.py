@@ -47,12 +47,17 @@ class LegOdometryConfig:
     bias_time_constant_s: the time constant τ [s] of :func:`blend_update`, which takes only the slow part of
       the odometry (a bias of v̂) and v̂'s fast part (2 s, several hops: chosen on the same recorded episodes,
       where 2–4 s gave the same bias and scatter).
+    bias_freeze_above_mps, bias_freeze_s: b is held for bias_freeze_s [s] after a step whose reference
+      is more than bias_freeze_above_mps [m/s] from the command (a push; 0.25 m/s as the loop's
+      conditional integration; 2 s: the push transients of the preset's policies last 1–2 s).
     """
 
     stance_window_steps: int = 4
     contact_threshold: float = 0.5
     leg: ParallelLeg = DEFAULT_LEG
     bias_time_constant_s: float = 2.0
+    bias_freeze_above_mps: float = 0.25
+    bias_freeze_s: float = 2.0
 
     def __post_init__(self):
         if int(self.stance_window_steps) != self.stance_window_steps or self.stance_window_steps < 1:
@@ -61,6 +66,9 @@ class LegOdometryConfig:
             raise ValueError(f"contact_threshold must be in (0, 1), got {self.contact_threshold}")
         if not self.bias_time_constant_s > 0.0:
             raise ValueError(f"bias_time_constant_s must be > 0, got {self.bias_time_constant_s}")
+        if not (self.bias_freeze_above_mps > 0.0 and self.bias_freeze_s >= 0.0):
+            raise ValueError(f"bias_freeze_above_mps must be > 0 and bias_freeze_s >= 0, got "
+                             f"{self.bias_freeze_above_mps}, {self.bias_freeze_s}")
 
 
 @struct.dataclass
@@ -116,14 +124,32 @@ def odometry_update(config: LegOdometryConfig, state: OdometryState, motor_angle
     return OdometryState(foot=foot, planted=planted, held=held, valid=valid), v_yaw, valid
 
 
-def blend_update(config: LegOdometryConfig, bias: jnp.ndarray, velocity_estimate_xy: jnp.ndarray,
-                 odometry_xy: jnp.ndarray, odometry_valid: jnp.ndarray, dt: float):
+@struct.dataclass
+class BlendState:
+    """bias: b (2,) [m/s], v̂'s slow offset; frozen_s: the time [s] left during which b is held."""
+
+    bias: jnp.ndarray
+    frozen_s: jnp.ndarray
+
+
+def blend_init() -> BlendState:
+    """No offset learnt, nothing held."""
+    return BlendState(bias=jnp.zeros((2,), jnp.float32), frozen_s=jnp.float32(0.0))
+
+
+def blend_update(config: LegOdometryConfig, state: BlendState, velocity_estimate_xy: jnp.ndarray,
+                 odometry_xy: jnp.ndarray, odometry_valid: jnp.ndarray, command: jnp.ndarray, dt: float):
     """A complementary filter of v̂ and the odometry: the reference is v̂ − b, where the bias b (2,)
     [m/s] follows v̂ − v_odo with the time constant τ = ``bias_time_constant_s``,
-    b ← b + (Δt/τ)((v̂ − v_odo) − b), while the odometry is valid (held before). Fast changes (a push)
-    come through v̂, which is smooth; the odometry only removes v̂'s slow offset, so its own noise
-    and the scatter of a held flight value are averaged over τ. Returns ``(bias, reference)``, the
-    reference from the bias before this step's update."""
-    reference = velocity_estimate_xy - bias
-    stepped = bias + (dt / config.bias_time_constant_s) * ((velocity_estimate_xy - odometry_xy) - bias)
-    return jnp.where(odometry_valid, stepped, bias), reference
+    b ← b + (Δt/τ)((v̂ − v_odo) − b), while the odometry is valid. Fast changes (a push) come through
+    v̂, which is smooth; the odometry only removes v̂'s slow offset, so its own noise and the scatter
+    of a held flight value are averaged over τ. A push would teach b the lag of v̂ behind the
+    odometry, so b is held for ``bias_freeze_s`` after any step whose reference is more than
+    ``bias_freeze_above_mps`` from the ``command`` (2,) [m/s] on either axis. Returns
+    ``(state, reference)``, the reference from the bias before this step's update."""
+    reference = velocity_estimate_xy - state.bias
+    large = jnp.any(jnp.abs(reference - command) > config.bias_freeze_above_mps)
+    frozen = jnp.where(large, jnp.float32(config.bias_freeze_s), jnp.maximum(state.frozen_s - dt, 0.0))
+    learn = jnp.logical_and(odometry_valid, jnp.logical_and(frozen <= 0.0, jnp.logical_not(large)))
+    stepped = state.bias + (dt / config.bias_time_constant_s) * ((velocity_estimate_xy - odometry_xy) - state.bias)
+    return BlendState(bias=jnp.where(learn, stepped, state.bias), frozen_s=frozen), reference

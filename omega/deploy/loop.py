@@ -654,11 +654,11 @@ class CommandIntegratingPolicy:
     def reset(self) -> None:
         from omega.control.command_integrator import integrator_init
 
-        from omega.control.leg_odometry import odometry_init
+        from omega.control.leg_odometry import blend_init, odometry_init
 
         self.integral = np.asarray(integrator_init())
         self.odometry_state = odometry_init(self.odometry_config)
-        self.blend_bias = np.zeros(2, np.float32)
+        self.blend_state = blend_init()
         self.steps = 0
         self.last_command_shown: Optional[np.ndarray] = None
         self.last_odometry: Optional[np.ndarray] = None
@@ -682,8 +682,9 @@ class CommandIntegratingPolicy:
                                                              o_t[OBS_RPY], jnp.float32(self.policy.last_contact), self.dt)
             self.last_odometry = np.asarray(v_odo)
             if self.reference == "blend":
-                bias, ref = blend_update(self.odometry_config, jnp.asarray(self.blend_bias), jnp.asarray(reference), v_odo, ok, self.dt)
-                self.blend_bias, reference = np.asarray(bias), np.asarray(ref)
+                self.blend_state, ref = blend_update(self.odometry_config, self.blend_state, jnp.asarray(reference), v_odo, ok,
+                                                     command, self.dt)
+                reference = np.asarray(ref)
             else:
                 reference, usable = np.asarray(v_odo), bool(ok)
         self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(reference),
