@@ -14,6 +14,7 @@ import numpy as np
 from omega.agents.config import PPOConfig, TrainConfig
 from omega.agents.variants import VARIANTS, variant_array
 from omega.control.command_integrator import CommandIntegratorConfig
+from omega.evaluation import INTEGRATOR_REFERENCES
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, assign_fields, override
 from omega.physics.env import HopperEnv
 from omega.physics.terrain import TerrainConfig
@@ -102,7 +103,7 @@ def add_integrator_arg(p: argparse.ArgumentParser) -> None:
                         "not in the paper): the policy is shown c - K_I * integral(v_est - c) dt, the correction bounded "
                         "by MAX m/s (default 0.15), integrating from SETTLE s (default 1.0), per axis only while |v_est - c| <= BELOW m/s "
                         "(default 0.25; inf: always); errors are still against c")
-    p.add_argument("--integrator-reference", default="estimate", choices=("estimate", "odometry", "blend", "true"),
+    p.add_argument("--integrator-reference", default="estimate", choices=INTEGRATOR_REFERENCES,
                    help="what the --command-integrator loop integrates: the policy's own velocity estimate (default), "
                         "leg odometry from the measured motor angles, attitude and contact estimate (omega.control.leg_odometry), "
                         "or blend: the estimate less its slow offset from the odometry (all three are what a robot has), or the simulator's true base velocity (a diagnostic only: the bound "
@@ -125,7 +126,8 @@ def integrator_from_args(args) -> CommandIntegratorConfig | None:
 
 
 def integrator_reference_from_args(args) -> str:
-    """--integrator-reference ("estimate" or "true"); "true" without --command-integrator is a SystemExit."""
+    """--integrator-reference (omega.evaluation.INTEGRATOR_REFERENCES); any but "estimate" without
+    --command-integrator is a SystemExit."""
     ref = getattr(args, "integrator_reference", "estimate")
     if ref != "estimate" and getattr(args, "command_integrator", None) is None:
         raise SystemExit(f"--integrator-reference {ref} needs --command-integrator")

@@ -28,8 +28,8 @@ from omega.agents.variants import ESTIMATE
 from omega.control.command_integrator import (
     CommandIntegratorConfig, corrected_command, integrator_init, integrator_update, with_policy_command,
 )
-from omega.control.leg_odometry import LegOdometryConfig, blend_init, blend_update, odometry_init, odometry_update
-from omega.physics.env import OBS_COMMAND, OBS_MOTOR_POS, OBS_RPY
+from omega.control.leg_odometry import LOOP_REFERENCES, LegOdometryConfig, reference_init, reference_update
+from omega.physics.env import OBS_COMMAND
 
 FLIGHT_CLEARANCE_M = 0.02  # acceptance: foot clearance ≥ 2 cm at apex in every cycle
 
@@ -94,7 +94,7 @@ def gait_summary(acc: Dict[str, jnp.ndarray], dt: float) -> Dict[str, jnp.ndarra
     )
 
 
-INTEGRATOR_REFERENCES = ("estimate", "odometry", "blend", "true")
+INTEGRATOR_REFERENCES = LOOP_REFERENCES + ("true",)  # "true": the simulator's velocity, a diagnostic
 
 
 def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = False,
@@ -124,7 +124,6 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         raise ValueError(f"integrator_reference must be one of {INTEGRATOR_REFERENCES}, got {integrator_reference!r}")
     use_truth = integrator_reference == "true"
     use_odometry = integrator_reference in ("odometry", "blend")
-    use_blend = integrator_reference == "blend"
     odo_cfg = odometry or LegOdometryConfig()
     dt = env.config.control_dt
 
@@ -133,14 +132,13 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
         window = jnp.maximum(jnp.round(period / dt), 1.0)  # control steps per commanded period
         zero = jnp.float32(0.0)
         init = dict(gait=gait_init(), err=zero, win_v=jnp.zeros(2, jnp.float32), win_err=zero, windows=zero,
-                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), odometry=odometry_init(odo_cfg),
-                    blend=blend_init())
+                    integral=integrator_init(), correction=jnp.zeros(2, jnp.float32), refs=reference_init(odo_cfg))
         has_estimate = None if integrator is None else variant[ESTIMATE] > 0  # a variant without v̂ keeps c
 
         def body(carry, k):
             s, acc = carry
             t0 = k.astype(jnp.float32) * dt
-            odo, reference, blend = acc["odometry"], jnp.zeros(2, jnp.float32), acc["blend"]
+            refs, reference = acc["refs"], jnp.zeros(2, jnp.float32)
             if integrator is None:
                 shown = command
                 action, v_est, c_est = policy(params, obs_stats, variant, s.obs)
@@ -149,15 +147,13 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                 shown = corrected_command(integrator, acc["integral"], command)
                 action, v_est, c_est = policy(params, obs_stats, variant,
                                               with_policy_command(s.obs, shown, OBS_COMMAND))
-                reference, usable = (s.info["base_lin_vel"][:2] if use_truth else v_est[:2]), has_estimate  # at t0, yaw frame
-                if use_odometry:
-                    odo, reference, odo_valid = odometry_update(odo_cfg, acc["odometry"], s.obs["state"][OBS_MOTOR_POS],
-                                                                s.obs["state"][OBS_RPY], c_est, dt)
-                    if use_blend:  # v̂ − b is a reference from the first step on
-                        blend, reference = blend_update(odo_cfg, blend, v_est[:2], reference, odo_valid, command, dt)
-                    else:
-                        usable = jnp.logical_and(has_estimate, odo_valid)
-                integral = integrator_update(integrator, acc["integral"], reference, command, t0, dt, usable)
+                if use_truth:  # at t0, yaw frame, like v̂
+                    reference, usable = s.info["base_lin_vel"][:2], True
+                else:
+                    refs, reference, usable = reference_update(integrator_reference, odo_cfg, refs, s.obs["state"],
+                                                               v_est[:2], c_est, command, dt)
+                integral = integrator_update(integrator, acc["integral"], reference, command, t0, dt,
+                                             jnp.logical_and(has_estimate, usable))
             seen = s.obs["state"]  # o_t of this step, as measured (noise, latency), before the command slice is changed
             s = env.step_no_reset(s, action)
             t = (k + 1).astype(jnp.float32) * dt
@@ -171,8 +167,7 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
             new = dict(gait=gait, err=acc["err"] + a * err, win_v=jnp.where(closes, 0.0, win_v),
                        win_err=acc["win_err"] + jnp.where(win_ok, jnp.linalg.norm(win_v / window - command), 0.0),
                        windows=acc["windows"] + win_ok.astype(jnp.float32),
-                       integral=integral, correction=acc["correction"] + a * (shown - command), odometry=odo,
-                       blend=blend)
+                       integral=integral, correction=acc["correction"] + a * (shown - command), refs=refs)
             trace = {}
             if record:
                 trace = dict(t=t, base_lin_vel=s.info["base_lin_vel"], velocity_estimate=v_est, contact_estimate=c_est,

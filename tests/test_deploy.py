@@ -400,7 +400,7 @@ def test_command_integrating_policy_on_leg_odometry():
     """reference="odometry": the robot's base moves at v over a planted foot (motor angles from the
     closed-form IK^P, a fixed tilted and yawed attitude), the stand-in policy's own estimate is
     exactly the command it is shown, so only the odometry can move the loop: I grows by Δt (v − c)
-    per policy step once settled (v in the heading frame), and last_odometry is v."""
+    per policy step once settled (v in the heading frame), and last_reference is v."""
     from omega.control.command_integrator import CommandIntegratorConfig
     from omega.deploy import CommandIntegratingPolicy
     from omega.deploy.loop import rpy_to_quat
@@ -433,7 +433,7 @@ def test_command_integrating_policy_on_leg_odometry():
     for _ in range(10 * 40):
         loop.tick()
     v_yaw = np.array([cy * v_w[0] + sy * v_w[1], -sy * v_w[0] + cy * v_w[1]])
-    np.testing.assert_allclose(pol.last_odometry, v_yaw, atol=2e-3)
+    np.testing.assert_allclose(pol.last_reference, v_yaw, atol=2e-3)
     seen = np.array([o["state"][11:13] for o in inner.seen])
     n = np.clip(np.arange(40) - 10, 0, None)
     np.testing.assert_allclose(seen, c - 2.0 * 0.02 * n[:, None] * (v_yaw - c)[None], atol=2e-3)
@@ -450,5 +450,5 @@ def test_command_integrating_policy_on_leg_odometry():
     b, tau = np.zeros(2), pol.odometry_config.bias_time_constant_s
     for k in range(1, 40):  # step 0 has one measurement, no odometry yet
         b = b + 0.02 / tau * ((shown[k] - v_yaw) - b)
-    np.testing.assert_allclose(np.asarray(pol.blend_state.bias), b, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(pol.reference_state.blend.bias), b, atol=2e-3)
     assert np.abs(b).max() > 0.02

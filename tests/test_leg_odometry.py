@@ -8,20 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from omega.control.leg_odometry import LegOdometryConfig, odometry_init, odometry_update, rpy_matrix
+from omega.control.leg_odometry import LegOdometryConfig, odometry_init, odometry_update
+from omega.deploy.lpms import rpy_to_matrix as _rot  # the robot side's R_z R_y R_x, a second construction
 from omega.kin.geometry import DEFAULT_LEG, nominal_foot_depth
 from omega.kin.parallel import solve_ik
 
 DT = 0.02
-
-
-def _rot(rpy):
-    """R_z R_y R_x from scipy-free elementary rotations (a second construction of rpy_matrix)."""
-    r, p, y = rpy
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
-    return rz @ ry @ rx
 
 
 def _planted_motion(v_world, steps, contact, yaw0=0.3):
@@ -51,9 +43,12 @@ def _run(cfg, qs, rpys, contact):
     return np.asarray(v), np.asarray(ok)
 
 
-def test_rpy_matrix_is_the_zyx_product():
+def test_odometry_rotation_is_the_zyx_product():
+    """The odometry's body → world rotation (the env's quaternion helpers) is R_z R_y R_x of the rpy."""
+    from omega.physics.env import _quat_to_mat, _rpy_to_quat
+
     rpy = np.array([0.3, -0.2, 1.1])
-    np.testing.assert_allclose(np.asarray(rpy_matrix(jnp.asarray(rpy))), _rot(rpy), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(_quat_to_mat(_rpy_to_quat(*jnp.asarray(rpy)))), _rot(rpy), atol=1e-6)
 
 
 def test_planted_foot_gives_the_base_velocity_in_the_yaw_frame():

@@ -21,6 +21,8 @@ the ±1 % leg-length tolerance, and a stance the contact estimate gets wrong.
 
 Inputs are what the robot measures and what o_t holds (``omega.physics.env.OBS_MOTOR_POS`` and
 ``OBS_RPY``) plus the encoder's contact estimate; everything is pure and jittable.
+:func:`reference_update` picks the loop's reference (v̂, the odometry or their blend) for both the
+evaluator and the robot's loop.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from flax import struct
 
 from omega.kin.geometry import DEFAULT_LEG, ParallelLeg
 from omega.kin.parallel import fk_unchecked
+from omega.physics.env import OBS_MOTOR_POS, OBS_RPY, _quat_to_mat, _rpy_to_quat
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,17 +86,6 @@ class OdometryState:
     valid: jnp.ndarray
 
 
-def rpy_matrix(rpy: jnp.ndarray) -> jnp.ndarray:
-    """R = R_z(yaw) R_y(pitch) R_x(roll) (3, 3), body → world, for rpy (3,) [rad] (the env's convention)."""
-    r, p, y = rpy[0], rpy[1], rpy[2]
-    cr, sr, cp, sp, cy, sy = jnp.cos(r), jnp.sin(r), jnp.cos(p), jnp.sin(p), jnp.cos(y), jnp.sin(y)
-    return jnp.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
 def odometry_init(config: LegOdometryConfig) -> OdometryState:
     """The state before the first measurement: no foot seen, no estimate."""
     w = int(config.stance_window_steps) + 1
@@ -109,7 +101,7 @@ def odometry_update(config: LegOdometryConfig, state: OdometryState, motor_angle
     frame of this measurement] and whether it is an estimate yet (False until the first two planted
     steps: v_xy is then 0)."""
     f, assembles = fk_unchecked(motor_angles, config.leg)
-    foot_now = rpy_matrix(rpy) @ f
+    foot_now = _quat_to_mat(_rpy_to_quat(rpy[0], rpy[1], rpy[2])) @ f  # body → world, the env's convention
     planted_now = (contact_estimate > config.contact_threshold) & assembles & jnp.all(jnp.isfinite(foot_now))
     foot = jnp.concatenate([jnp.where(planted_now, foot_now, 0.0)[None], state.foot[:-1]])
     planted = jnp.concatenate([planted_now[None], state.planted[:-1]])
@@ -153,3 +145,37 @@ def blend_update(config: LegOdometryConfig, state: BlendState, velocity_estimate
     learn = jnp.logical_and(odometry_valid, jnp.logical_and(frozen <= 0.0, jnp.logical_not(large)))
     stepped = state.bias + (dt / config.bias_time_constant_s) * ((velocity_estimate_xy - odometry_xy) - state.bias)
     return BlendState(bias=jnp.where(learn, stepped, state.bias), frozen_s=frozen), reference
+
+
+# What the outer loop of omega.control.command_integrator can integrate on a robot (omega.evaluation
+# adds "true", the simulator's velocity, as a diagnostic): the policy's v̂, the odometry, or the blend.
+LOOP_REFERENCES = ("estimate", "odometry", "blend")
+
+
+@struct.dataclass
+class ReferenceState:
+    """The state of every reference (the odometry's and the blend's), carried whichever is used."""
+
+    odometry: OdometryState
+    blend: BlendState
+
+
+def reference_init(config: LegOdometryConfig) -> ReferenceState:
+    return ReferenceState(odometry=odometry_init(config), blend=blend_init())
+
+
+def reference_update(kind: str, config: LegOdometryConfig, state: ReferenceState, obs_t: jnp.ndarray,
+                     velocity_estimate_xy: jnp.ndarray, contact_estimate: jnp.ndarray, command: jnp.ndarray, dt: float):
+    """The loop's reference at one control step, ``kind`` one of ``LOOP_REFERENCES``: from o_t as
+    measured (17,), the policy's v̂ (2,) [m/s, yaw frame] and contact estimate, the user's command (2,).
+    Returns ``(state, reference (2,) [m/s, yaw frame], usable)``; ``usable`` is False while the
+    odometry alone has no estimate yet (no integration before the first stance)."""
+    if kind not in LOOP_REFERENCES:
+        raise ValueError(f"reference must be one of {LOOP_REFERENCES}, got {kind!r}")
+    if kind == "estimate":
+        return state, velocity_estimate_xy, jnp.asarray(True)
+    odo, v_odo, valid = odometry_update(config, state.odometry, obs_t[OBS_MOTOR_POS], obs_t[OBS_RPY], contact_estimate, dt)
+    if kind == "odometry":
+        return state.replace(odometry=odo), v_odo, valid
+    blend, reference = blend_update(config, state.blend, velocity_estimate_xy, v_odo, valid, command, dt)
+    return ReferenceState(odometry=odo, blend=blend), reference, jnp.asarray(True)  # v̂ − b from the first step on

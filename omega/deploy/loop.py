@@ -618,11 +618,9 @@ class CommandIntegratingPolicy:
         (:mod:`omega.control.leg_odometry`; no integration before the first stance); or "blend",
         v̂ less its slow offset from the odometry (``leg_odometry.blend_update``).
       odometry: its ``LegOdometryConfig`` (default: its defaults).
-    ``last_command_shown`` is the command of the last call (``last_odometry`` the odometry's
-    velocity [m/s, heading frame], or None); ``reset()`` starts a new episode (the loop's ``reset`` calls it).
+    ``last_command_shown`` is the command of the last call, ``last_reference`` what the loop integrated
+    then [m/s, heading frame]; ``reset()`` starts a new episode (the loop's ``reset`` calls it).
     """
-
-    REFERENCES = ("estimate", "odometry", "blend")
 
     def __init__(self, policy, config=None, policy_hz: float = 50.0, reference: str = "estimate", odometry=None):
         from omega.agents.variants import ESTIMATE
@@ -635,10 +633,10 @@ class CommandIntegratingPolicy:
         variant = getattr(policy, "variant", None)
         if variant is not None and float(np.asarray(variant)[ESTIMATE]) <= 0:
             raise ValueError("this policy's variant has no explicit velocity estimate (latent only): nothing to integrate")
-        from omega.control.leg_odometry import LegOdometryConfig
+        from omega.control.leg_odometry import LOOP_REFERENCES, LegOdometryConfig
 
-        if reference not in self.REFERENCES:
-            raise ValueError(f"reference must be one of {self.REFERENCES} (a robot has no true velocity), got {reference!r}")
+        if reference not in LOOP_REFERENCES:
+            raise ValueError(f"reference must be one of {LOOP_REFERENCES} (a robot has no true velocity), got {reference!r}")
         if reference != "estimate" and not hasattr(policy, "last_contact"):
             raise TypeError(f"{type(policy).__name__} keeps no last_contact: the odometry needs the policy's contact estimate")
         self.policy, self.config = policy, config or CommandIntegratorConfig()
@@ -653,40 +651,29 @@ class CommandIntegratingPolicy:
 
     def reset(self) -> None:
         from omega.control.command_integrator import integrator_init
-
-        from omega.control.leg_odometry import blend_init, odometry_init
+        from omega.control.leg_odometry import reference_init
 
         self.integral = np.asarray(integrator_init())
-        self.odometry_state = odometry_init(self.odometry_config)
-        self.blend_state = blend_init()
+        self.reference_state = reference_init(self.odometry_config)
         self.steps = 0
         self.last_command_shown: Optional[np.ndarray] = None
-        self.last_odometry: Optional[np.ndarray] = None
+        self.last_reference: Optional[np.ndarray] = None
 
     def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
         import jax.numpy as jnp
 
         from omega.control.command_integrator import corrected_command, integrator_update, with_policy_command
+        from omega.control.leg_odometry import reference_update
 
         command = jnp.asarray(np.asarray(obs["state"], np.float32)[self._command_slice])  # the user's, as the loop built o_t
         shown = corrected_command(self.config, jnp.asarray(self.integral), command)
         view = with_policy_command({k: jnp.asarray(v, jnp.float32) for k, v in obs.items()}, shown, self._command_slice)
         action = self.policy({k: np.asarray(v) for k, v in view.items()})
-        reference, usable = np.asarray(self.policy.last_velocity, np.float32)[:2], True
-        if self.reference != "estimate":
-            from omega.control.leg_odometry import blend_update, odometry_update
-            from omega.physics.env import OBS_MOTOR_POS, OBS_RPY
-
-            o_t = jnp.asarray(np.asarray(obs["state"], np.float32))
-            self.odometry_state, v_odo, ok = odometry_update(self.odometry_config, self.odometry_state, o_t[OBS_MOTOR_POS],
-                                                             o_t[OBS_RPY], jnp.float32(self.policy.last_contact), self.dt)
-            self.last_odometry = np.asarray(v_odo)
-            if self.reference == "blend":
-                self.blend_state, ref = blend_update(self.odometry_config, self.blend_state, jnp.asarray(reference), v_odo, ok,
-                                                     command, self.dt)
-                reference = np.asarray(ref)
-            else:
-                reference, usable = np.asarray(v_odo), bool(ok)
+        self.reference_state, reference, usable = reference_update(
+            self.reference, self.odometry_config, self.reference_state, jnp.asarray(np.asarray(obs["state"], np.float32)),
+            jnp.asarray(np.asarray(self.policy.last_velocity, np.float32)[:2]), jnp.float32(getattr(self.policy, "last_contact", 0.0)),
+            command, self.dt)
+        self.last_reference = np.asarray(reference)
         self.integral = np.asarray(integrator_update(self.config, jnp.asarray(self.integral), jnp.asarray(reference),
                                                      command, self.steps * self.dt, self.dt, usable))
         self.last_command_shown = np.asarray(shown)
