@@ -199,24 +199,32 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    # Horizontal and vertical velocity in separate panels: the hop's v_z (±1.5 m/s) would hide the push on v_x.
+    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True, gridspec_kw=dict(height_ratios=(1.0, 1.2, 0.8, 0.6)))
     for i, name in enumerate(("roll [rad]", "pitch [rad]", "length [m]")):
         ax[0].plot(t, tr["q_serial"][:, i], label=name)
     ax[0].set_ylabel("template joints")
-    ax[0].legend(loc="upper right", fontsize=8)
-    for i, c in enumerate("xyz"):
+    ax[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    for i, c in enumerate("xy"):
         ax[1].plot(t, tr["base_lin_vel"][:, i], label=f"true v_{c}", color=f"C{i}")
         ax[1].plot(t, tr["velocity_estimate"][:, i], "--", label=f"estimated v_{c}", color=f"C{i}")
+    ax[1].axhline(PAPER_COMMAND_M_S[0], color="0.5", lw=0.8, label="v_x command")
     if integrator is not None:  # what the outer loop showed the policy instead of the 0.2 m/s command
         ax[1].plot(t, tr["policy_command"][:, 0], ":", color="k", label="v_x command shown (integrator)")
-    if "velocity_odometry" in tr:  # the loop's reference with --integrator-reference odometry
-        ax[1].plot(t, tr["velocity_odometry"][:, 0], "-.", color="C0", alpha=0.6, label="leg odometry v_x")
-    ax[1].set_ylabel("base velocity [m/s]")
-    ax[1].legend(loc="upper right", fontsize=8, ncol=2)
-    ax[2].plot(t, tr["contact"], label="contact")
-    ax[2].plot(t, stance.astype(float) * 0.9, label="scheduled stance", alpha=0.6)
-    ax[2].set_ylabel("contact")
-    ax[2].set_xlabel("time [s]")
+    if "velocity_odometry" in tr:  # the loop's reference with --integrator-reference odometry or blend
+        ref_label = "leg odometry v_x" if reference == "odometry" else "blend v_x (v̂ less its offset from the odometry)"
+        ax[1].plot(t, tr["velocity_odometry"][:, 0], "-.", color="C0", alpha=0.6, label=ref_label)
+    ax[1].set_ylabel("horizontal base velocity\n[m/s, yaw frame]")
+    ax[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside: the push peak stays visible
+    ax[2].plot(t, tr["base_lin_vel"][:, 2], label="true v_z", color="C2")
+    ax[2].plot(t, tr["velocity_estimate"][:, 2], "--", label="estimated v_z", color="C2")
+    ax[2].set_ylabel("v_z [m/s]")
+    ax[2].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    ax[3].plot(t, tr["contact"], label="contact")
+    ax[3].plot(t, stance.astype(float) * 0.9, label="scheduled stance", alpha=0.6)
+    ax[3].set_ylabel("contact")
+    ax[3].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    ax[3].set_xlabel("time [s]")
     for x in ax:
         x.axvline(PAPER_PUSH_TIME_S, color="k", ls=":")
         if np.isfinite(rec):
