@@ -59,6 +59,9 @@ RECOVERY_HOLD_S = 2.0  # chosen: inside both bands for 2 s (5 periods at T = 0.4
 # (0.05 m/s). A quiet robot (the nominal one) has a pre-push band of ~0.02 m/s, tighter than the
 # speed tolerance the policy is judged by, so the band definition alone asks more of it than of a noisy one.
 SPEED_TOLERANCE_M_S = 0.05
+# The figure's label for the loop's reference where it is not one of the lines already drawn (v̂, the true velocity).
+OWN_REFERENCE_LABELS = {"odometry": "leg odometry v_x (the loop's reference)",
+                        "blend": "blend v_x, v̂ − b (the loop's reference)"}
 
 
 def period_means(t, x, period):
@@ -204,28 +207,24 @@ def main(argv=None):
     for i, name in enumerate(("roll [rad]", "pitch [rad]", "length [m]")):
         ax[0].plot(t, tr["q_serial"][:, i], label=name)
     ax[0].set_ylabel("template joints")
-    ax[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     for i, c in enumerate("xy"):
         ax[1].plot(t, tr["base_lin_vel"][:, i], label=f"true v_{c}", color=f"C{i}")
         ax[1].plot(t, tr["velocity_estimate"][:, i], "--", label=f"estimated v_{c}", color=f"C{i}")
     ax[1].axhline(PAPER_COMMAND_M_S[0], color="0.5", lw=0.8, label="v_x command")
     if integrator is not None:  # what the outer loop showed the policy instead of the 0.2 m/s command
         ax[1].plot(t, tr["policy_command"][:, 0], ":", color="k", label="v_x command shown (integrator)")
-    if "velocity_odometry" in tr:  # the loop's reference with --integrator-reference odometry or blend
-        ref_label = "leg odometry v_x" if reference == "odometry" else "blend v_x (v̂ less its offset from the odometry)"
-        ax[1].plot(t, tr["velocity_odometry"][:, 0], "-.", color="C0", alpha=0.6, label=ref_label)
+    if reference in OWN_REFERENCE_LABELS:  # a reference that is not already drawn (v̂, the true velocity)
+        ax[1].plot(t, tr["loop_reference"][:, 0], "-.", color="C0", alpha=0.6, label=OWN_REFERENCE_LABELS[reference])
     ax[1].set_ylabel("horizontal base velocity\n[m/s, yaw frame]")
-    ax[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside: the push peak stays visible
     ax[2].plot(t, tr["base_lin_vel"][:, 2], label="true v_z", color="C2")
     ax[2].plot(t, tr["velocity_estimate"][:, 2], "--", label="estimated v_z", color="C2")
     ax[2].set_ylabel("v_z [m/s]")
-    ax[2].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     ax[3].plot(t, tr["contact"], label="contact")
     ax[3].plot(t, stance.astype(float) * 0.9, label="scheduled stance", alpha=0.6)
     ax[3].set_ylabel("contact")
-    ax[3].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     ax[3].set_xlabel("time [s]")
     for x in ax:
+        x.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)  # outside the axes: the push peak stays visible
         x.axvline(PAPER_PUSH_TIME_S, color="k", ls=":")
         if np.isfinite(rec):
             x.axvline(PAPER_PUSH_TIME_S + rec, color="g", ls=":")

@@ -117,13 +117,12 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
     first stance); "blend", v̂ less its slow offset from the odometry (leg_odometry.blend_update);
     all three are what a robot has. Or "true", the simulator's base velocity at the same
     step, a diagnostic only: the bound of what any better velocity reference could give the loop.
-    With ``record`` and "odometry" or "blend" the trace holds ``velocity_odometry`` (2) [m/s, yaw
-    frame], the loop's reference (the odometry itself, or v̂ − b).
+    With ``record`` and an integrator the trace holds ``loop_reference`` (2) [m/s, yaw frame], what
+    the loop integrated at each step (v̂, the odometry, v̂ − b, or the true velocity).
     """
     if integrator_reference not in INTEGRATOR_REFERENCES:
         raise ValueError(f"integrator_reference must be one of {INTEGRATOR_REFERENCES}, got {integrator_reference!r}")
     use_truth = integrator_reference == "true"
-    use_odometry = integrator_reference in ("odometry", "blend")
     odo_cfg = odometry or LegOdometryConfig()
     dt = env.config.control_dt
 
@@ -175,8 +174,8 @@ def make_evaluator(env: Any, policy: Callable, num_steps: int, record: bool = Fa
                              contact=s.info["contact"], phase=s.info["phase"], clearance=s.info["foot_clearance"],
                              base_pos=s.info["base_pos"], base_rpy=s.info["base_rpy"], alive=a, qpos=s.data.qpos,
                              policy_command=shown, observation=seen)
-                if use_odometry:
-                    trace["velocity_odometry"] = reference
+                if integrator is not None:
+                    trace["loop_reference"] = reference
             return (s, new), trace
 
         (_, acc), trace = jax.lax.scan(body, (state, init), jnp.arange(num_steps))

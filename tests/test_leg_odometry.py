@@ -122,7 +122,7 @@ def test_odometry_follows_the_simulated_base_while_hopping(hopping_episode):
     _, _, tr = hopping_episode
     assert tr["alive"].all()
     v_true = np.concatenate([np.zeros((1, 3)), tr["base_lin_vel"][:-1]])[:, :2]  # at each step's start
-    v_odo = tr["velocity_odometry"]
+    v_odo = tr["loop_reference"]
     steady = slice(75, None)  # from 1.5 s
     np.testing.assert_allclose(v_odo[steady].mean(0), v_true[steady].mean(0), atol=0.01)  # measured 0.0006
     w = 20  # 0.4 s windows
@@ -135,7 +135,7 @@ def test_loop_integrates_the_odometry(hopping_episode):
     """The shown command, rebuilt in numpy from the recorded odometry with the loop's rules written
     out again (settle time, bound, conditional integration, no integration before the first stance)."""
     cfg, c, tr = hopping_episode
-    v = tr["velocity_odometry"]
+    v = tr["loop_reference"]
     valid = np.maximum.accumulate(np.abs(v).sum(1) > 0)  # an estimate exists from the first stance on
     bound = cfg.max_correction_mps / cfg.gain_per_s
     integral, want = np.zeros(2), []
