@@ -130,36 +130,53 @@ def state_from_policies(state, file: Path, runs, preset_name: str, widen_critic:
     --eval-only where the checkpoints did not travel (a GPU run brought back without them), and
     for --init-from (also the adapted learning rate where the file holds it, which --init-from
     then replaces: ``fresh_optimiser_rate``; the optimiser and env states stay those of
-    ``state``). ``widen_critic``: a saved critic without the 2 entries of
-    ``EnvConfig.critic_vel_mean`` is widened to take them (omega.agents.critic_input: same values,
-    v̄'s statistics start from those of the command it tracks). ``widen_history``: a saved
-    encoder with a shorter window than this env's ``history_len`` is lengthened to it
-    (omega.agents.history_input: zero weights on the older frames, so the same outputs)."""
-    got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
-
+    ``state``). ``widen_critic``, ``widen_history``: as in ``saved_policies``, which loads and
+    checks the file against the input sizes of ``state``'s networks."""
     mean = state.obs_stats.mean  # the critic's input is o_t + the privileged part
-    want = int(np.shape(mean["privileged_state"])[-1]) - int(np.shape(mean["state"])[-1])
+    obs_size = int(np.shape(mean["state"])[-1])
+    privileged_size = int(np.shape(mean["privileged_state"])[-1]) - obs_size
+    history_len = encoder_history_len(jax.tree.map(lambda x: x[0], state.params), obs_size)
+    return with_saved_policies(state, saved_policies(file, runs, preset_name, obs_size, privileged_size, history_len,
+                                                     widen_critic=widen_critic, widen_history=widen_history))
+
+
+def saved_policies(file: Path, runs, preset_name: str, obs_size: int, privileged_size: int, history_len: int,
+                   widen_critic: bool = False, widen_history: bool = False):
+    """Each run's saved policy in ``file`` (``load_policy``'s dict), checked against the network
+    inputs of the env it is to continue in, before anything is compiled: o_t of ``obs_size``
+    entries, a privileged part of ``privileged_size`` and an encoder window of ``history_len``
+    steps. A mismatch stops with a message saying which setting to match. ``widen_critic``: a
+    saved critic without the 2 entries of ``EnvConfig.critic_vel_mean`` is widened to take them
+    (omega.agents.critic_input: same values, v̄'s statistics start from those of the command it
+    tracks). ``widen_history``: a saved encoder with a shorter window than ``history_len`` is
+    lengthened to it (omega.agents.history_input: zero weights on the older frames, so the same
+    outputs)."""
+    got = [load_policy_or_exit(file, (v, seed), preset_name, "ablation") for v, seed in runs]
     for (v, seed), g in zip(runs, got):
         have = g["networks"].privileged_size  # as load_policy read it off the saved statistics
-        if widen_critic and want - have == VEL_MEAN_SIZE:
+        if widen_critic and privileged_size - have == VEL_MEAN_SIZE:
             cmd = OBS_COMMAND  # v_x, v_y of o_t: the command that v̄ tracks
             st = g["obs_stats"]
             g["params"], g["obs_stats"] = widen_critic_input(g["params"], st, np.asarray(st.mean["state"])[cmd],
                                                              np.asarray(st.std["state"])[cmd])
-        elif have != want:  # e.g. a critic trained without EnvConfig.critic_vel_mean into an env with it
+        elif have != privileged_size:  # e.g. a critic trained without EnvConfig.critic_vel_mean into an env with it
             raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s critic takes a privileged state of {have} "
-                             f"entries, this env's has {want} (--env critic_vel_mean must match the saved run's, "
-                             "or --widen-critic to add v̄ to a saved critic)")
-    obs_size = int(np.shape(mean["state"])[-1])
-    want_h = encoder_history_len(jax.tree.map(lambda x: x[0], state.params), obs_size)
+                             f"entries, this env's has {privileged_size} (--env critic_vel_mean must match the saved "
+                             "run's, or --widen-critic to add v̄ to a saved critic)")
     for (v, seed), g in zip(runs, got):
         have_h = encoder_history_len(g["params"], obs_size)
-        if widen_history and have_h < want_h:
-            g["params"] = widen_encoder_history(g["params"], obs_size, want_h)
-        elif have_h != want_h:
+        if widen_history and have_h < history_len:
+            g["params"] = widen_encoder_history(g["params"], obs_size, history_len)
+        elif have_h != history_len:
             raise SystemExit(f"[ablation] {file}: run ({v!r}, {seed})'s encoder reads a history of {have_h} steps, "
-                             f"this env's is {want_h} (--env history_len must match the saved run's, or "
+                             f"this env's is {history_len} (--env history_len must match the saved run's, or "
                              "--widen-history to lengthen a saved encoder's window)")
+    return got
+
+
+def with_saved_policies(state, got):
+    """``state`` with each run's params, observation statistics, variant, iteration and (where
+    saved) adapted learning rate replaced by those of ``got`` (``saved_policies``, in run order)."""
     lr = np.asarray(state.learning_rate).copy()
     for i, g in enumerate(got):  # the adapted learning rate where the file has it (files since 2026-12-16)
         if g.get("learning_rate") is not None:
@@ -332,12 +349,7 @@ def main(argv=None):
     env = training_env(preset, overrides=a.env)
     tcfg = init_from_warmup(train_config(preset), bool(a.init_from) and not a.eval_only, preset.get("train", ()))
     trainer = make_trainer(tcfg, env)
-    state = init_sweep(trainer, runs)
-    print(f"[ablation] {len(runs)} runs ({', '.join(variants)} x {preset['seeds']} seeds), {tcfg.num_envs} envs each, "
-          f"{preset['num_chunks']} chunks x {tcfg.iterations_per_chunk} iterations, device {jax.devices()[0].device_kind}", flush=True)
-    chunk, mode = make_sweep_chunk(trainer, a.sweep)
-    print(f"[ablation] sweep mode: {mode}", flush=True)
-    stages, final_env = [(0, chunk)], list(a.env)
+    stage_envs, final_env = [], list(a.env)
     for start, assignments in env_from:  # later stages: the same networks and state, another env
         final_env += assignments
         stage_env = training_env(preset, overrides=final_env)
@@ -347,13 +359,23 @@ def main(argv=None):
         if stage_env.history_len != env.history_len:  # so is the encoder's
             raise SystemExit(f"--env-from {start}:{' '.join(assignments)}: the history window would change length "
                              f"({env.history_len} -> {stage_env.history_len}); set history_len with --env")
+        stage_envs.append((start, assignments, stage_env))
+    saved = None  # --init-from: loaded and checked against this env before anything is compiled
+    if a.init_from and not a.eval_only:
+        saved = saved_policies(Path(a.init_from), runs, a.preset, env.observation_size, env.privileged_size,
+                               env.history_len, widen_critic=a.widen_critic, widen_history=a.widen_history)
+    state = init_sweep(trainer, runs)
+    print(f"[ablation] {len(runs)} runs ({', '.join(variants)} x {preset['seeds']} seeds), {tcfg.num_envs} envs each, "
+          f"{preset['num_chunks']} chunks x {tcfg.iterations_per_chunk} iterations, device {jax.devices()[0].device_kind}", flush=True)
+    chunk, mode = make_sweep_chunk(trainer, a.sweep)
+    print(f"[ablation] sweep mode: {mode}", flush=True)
+    stages = [(0, chunk)]
+    for start, assignments, stage_env in stage_envs:
         stages.append((start, make_sweep_chunk(make_trainer(tcfg, stage_env), a.sweep)[0]))
         print(f"[ablation] from chunk {start + 1} on: --env {' --env '.join(assignments)}", flush=True)
     start_chunk = 0
-    if a.init_from and not a.eval_only:
-        state = fresh_optimiser_rate(state_from_policies(state, Path(a.init_from), runs, a.preset,
-                                                         widen_critic=a.widen_critic, widen_history=a.widen_history),
-                                     tcfg.ppo)
+    if saved is not None:
+        state = fresh_optimiser_rate(with_saved_policies(state, saved), tcfg.ppo)
         start_chunk = chunks_trained(state.iteration, tcfg.iterations_per_chunk, preset["num_chunks"])
         print(f"[ablation] runs start from {a.init_from} (iteration {start_chunk * tcfg.iterations_per_chunk}, "
               f"i.e. from chunk {start_chunk + 1}; fresh optimisers and environments, the learning rate from "

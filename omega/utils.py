@@ -7,6 +7,12 @@ from pathlib import Path
 
 CPU_XLA_FLAGS = "--xla_cpu_enable_concurrency_optimized_scheduler=false --xla_cpu_multi_thread_eigen=false"
 
+# XLA flags for the test suite (tests/conftest.py) and the notebooks' test kernels: their programs are
+# small and run for a few steps, so compiling dominates. Backend optimisation level 0 and no expensive
+# LLVM passes took the suite from 684 s to 556 s on a 2-core CPU (jax 0.10.2, 2026-12-21; all 248
+# tests passed both ways). The programs run slower, which these runs do not notice.
+FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
 # Where JAX's persistent compilation cache lives unless OMEGA_JAX_CACHE says otherwise.
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "omega" / "jax"
 
@@ -18,10 +24,16 @@ def cpu_safe_xla_flags() -> None:
 
     Must run before JAX initialises its backend (import-time of the experiment modules).
     """
-    for flag in CPU_XLA_FLAGS.split():
-        flags = os.environ.get("XLA_FLAGS", "")
-        if flag.split("=")[0] not in flags:
-            os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+    add_xla_flags(CPU_XLA_FLAGS)
+
+
+def add_xla_flags(flags: str) -> None:
+    """Append each ``--name=value`` of ``flags`` to ``XLA_FLAGS`` unless that name is set there
+    already (a value the user set wins). Only takes effect before JAX initialises its backend."""
+    for flag in flags.split():
+        current = os.environ.get("XLA_FLAGS", "")
+        if flag.split("=")[0] not in current:
+            os.environ["XLA_FLAGS"] = (current + " " + flag).strip()
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:

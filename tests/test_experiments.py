@@ -244,12 +244,18 @@ def test_init_from_holds_the_learning_rate_for_one_iteration():
     # a longer history_len makes the encoder's input 3 frames longer
     ("history_len=8", "encoder reads a history of 5 steps, this env's is 8", r"history window would change length \(5 -> 8\)"),
 ])
-def test_a_network_input_of_another_size_is_refused(tmp_path, setting, saved_msg, stage_msg):
+def test_a_network_input_of_another_size_is_refused(tmp_path, monkeypatch, setting, saved_msg, stage_msg):
     """Continuing a saved policy (critic of 26 entries, encoder of 5 steps) in an env whose
     network inputs are longer, without --widen-critic / --widen-history, or switching the
-    setting on in a later stage, stops with a clear message before any training (not a shape
-    error inside the jitted step)."""
+    setting on in a later stage, stops with a clear message before anything is compiled (not a
+    shape error inside the jitted step, nor after the sweep's initial state is built)."""
+    import experiments.ablation as ablation
     from experiments.ablation import main
+
+    def no_init(*_):
+        raise AssertionError("the sweep's initial state was built before the refusal")
+
+    monkeypatch.setattr(ablation, "init_sweep", no_init)
 
     policy = "docs/policies/ablation_paper800_cpu1024_proposed_seed0.npz"
     small = ["--preset", "paper", "--variants", "proposed", "--seeds", "1", "--envs", "4", "--out", str(tmp_path)]

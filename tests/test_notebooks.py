@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from omega.utils import CPU_XLA_FLAGS
+from omega.utils import CPU_XLA_FLAGS, FAST_COMPILE_XLA_FLAGS
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -14,11 +14,10 @@ pytest.importorskip("ipykernel")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 # Fast XLA compiles for the kernel: the tiny runs are all compile, so backend optimisation buys nothing
 # (measured on 2 cores: the quickstart's programs compiled cold in 124 s instead of 189 s; same numbers).
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
 def run_notebook(name: str, tmp_path: Path, monkeypatch) -> float:
-    monkeypatch.setenv("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_FLAGS}")  # the kernel inherits the env
+    monkeypatch.setenv("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_XLA_FLAGS}")  # the kernel inherits the env
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.setenv("OMEGA_QUICKSTART_OUT", str(tmp_path / "quickstart"))
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
