@@ -5,19 +5,17 @@ from pathlib import Path
 
 import pytest
 
-from omega.utils import CPU_XLA_FLAGS, FAST_COMPILE_XLA_FLAGS
-
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-# Fast XLA compiles for the kernel: the tiny runs are all compile, so backend optimisation buys nothing
-# (measured on 2 cores: the quickstart's programs compiled cold in 124 s instead of 189 s; same numbers).
 
 
 def run_notebook(name: str, tmp_path: Path, monkeypatch) -> float:
-    monkeypatch.setenv("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_XLA_FLAGS}")  # the kernel inherits the env
+    # The kernel inherits this process's environment, so XLA_FLAGS as conftest.py left it: the CPU-safe
+    # flags and the fast compiles (the tiny runs are all compile: the quickstart's programs compiled
+    # cold in 124 s instead of 189 s on 2 cores, same numbers), unless OMEGA_TEST_FULL_OPT=1.
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.setenv("OMEGA_QUICKSTART_OUT", str(tmp_path / "quickstart"))
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
