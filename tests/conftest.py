@@ -2,7 +2,7 @@
 
 import os
 
-from omega.utils import FAST_COMPILE_XLA_FLAGS, add_xla_flags, cpu_safe_xla_flags, enable_compilation_cache  # noqa: E402
+from omega.utils import FAST_COMPILE_XLA_FLAGS, add_xla_flags, cpu_safe_xla_flags, enable_compilation_cache
 
 # Batched MJX can deadlock on a 2-core CPU without these flags (see omega.utils).
 cpu_safe_xla_flags()

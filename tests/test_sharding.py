@@ -47,7 +47,7 @@ def _child() -> dict:
     from jax.sharding import PartitionSpec as P
 
     from omega.agents import sharding
-    from omega.agents.testing import FAST_COMPILE, small_config
+    from omega.agents.testing import small_config
     from omega.agents.toy_env import ToyHopEnv
     from omega.agents.train import make_trainer
     from omega.agents.variants import VARIANTS
@@ -94,8 +94,8 @@ def _child() -> dict:
 
     # single device
     dev0 = jax.devices()[0]
-    init = jax.jit(trainer.init, compiler_options=FAST_COMPILE)
-    single_chunk = jax.jit(trainer.train_chunk, compiler_options=FAST_COMPILE)
+    init = jax.jit(trainer.init)
+    single_chunk = jax.jit(trainer.train_chunk)
     init_states = [jax.device_put(init(jax.random.PRNGKey(s), VARIANTS[v]), dev0) for s, v in runs]
     single = [train(single_chunk, s) for s in init_states]
     lap("single")
@@ -106,14 +106,14 @@ def _child() -> dict:
     assert dict(mesh.shape) == {"runs": 1, "envs": NUM_DEVICES}
     # The plain trainer, or with the minibatch-sharding hook once make_trainer has it.
     trainer = sharding.make_sharded_trainer(cfg, env, mesh)
-    sh_init = sharding.make_sharded_init(trainer, mesh, compiler_options=FAST_COMPILE)
+    sh_init = sharding.make_sharded_init(trainer, mesh)
     s0 = sh_init(jax.random.PRNGKey(runs[0][0]), runs[0][1])
     assert s0.env_state.pos.sharding.spec == P("envs"), s0.env_state.pos.sharding
     assert len(s0.env_state.pos.addressable_shards) == NUM_DEVICES
     assert s0.env_state.pos.addressable_shards[0].data.shape[0] == cfg.num_envs // NUM_DEVICES
     out["init_envs4"] = worst(s0, jax.device_get(init_states[0]))
     lap("sharded_init")
-    chunk = sharding.make_sharded_train_chunk(trainer, mesh, compiler_options=FAST_COMPILE)
+    chunk = sharding.make_sharded_train_chunk(trainer, mesh)
     state1, m1 = chunk(sharding.shard_state(jax.device_get(init_states[0]), mesh))
     assert state1.tracker.ret.sharding.spec == P("envs")
     assert state1.params["actor"]["params"]["log_std"].sharding.is_fully_replicated
@@ -143,8 +143,7 @@ def _child() -> dict:
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *jax.device_get(init_states))
     stacked = sharding.shard_state(stacked, mesh22, stacked=True)
     assert stacked.env_state.pos.sharding.spec == P("runs", "envs")
-    sweep_chunk = sharding.make_sharded_train_chunk(trainer, mesh22, stacked=True,
-                                                    compiler_options=FAST_COMPILE)
+    sweep_chunk = sharding.make_sharded_train_chunk(trainer, mesh22, stacked=True)
     st, ms = train(sweep_chunk, stacked)
     for i in range(len(runs)):
         pick = lambda t: jax.tree.map(lambda x: x[i], t)  # noqa: E731

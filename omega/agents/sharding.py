@@ -135,8 +135,7 @@ def _stack_abstract(tree: Any, n: int) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape, x.dtype), tree)
 
 
-def make_sharded_init(trainer, mesh: Mesh, stacked: bool = False,
-                      compiler_options: Optional[dict] = None) -> Callable:
+def make_sharded_init(trainer, mesh: Mesh, stacked: bool = False) -> Callable:
     """``init(key, variant) -> TrainState`` computed directly into the sharded layout (each
     device resets only its own environments; works in multi-process runs). With
     ``stacked=True`` it takes stacked keys (R, 2) and variants (R, 2) and returns a stacked
@@ -150,7 +149,7 @@ def make_sharded_init(trainer, mesh: Mesh, stacked: bool = False,
         fn = jax.vmap(trainer.init)
         abstract = _stack_abstract(abstract, mesh.shape[RUNS])
     out = state_sharding(abstract, mesh, stacked)
-    jitted = jax.jit(fn, out_shardings=out, compiler_options=compiler_options)
+    jitted = jax.jit(fn, out_shardings=out)
 
     def init(key, variant):
         from omega.agents.variants import variant_array
@@ -165,8 +164,7 @@ def make_sharded_init(trainer, mesh: Mesh, stacked: bool = False,
 
 
 def make_sharded_train_chunk(trainer, mesh: Mesh, stacked: bool = False,
-                             num_runs: Optional[int] = None, donate: bool = False,
-                             compiler_options: Optional[dict] = None
+                             num_runs: Optional[int] = None, donate: bool = False
                              ) -> Callable[[Any], Tuple[Any, Any]]:
     """``chunk(state) -> (state, metrics)``: ``trainer.train_chunk`` (``vmap`` of it with
     ``stacked=True``) jitted for a state laid out by :func:`state_sharding` on ``mesh``.
@@ -190,7 +188,7 @@ def make_sharded_train_chunk(trainer, mesh: Mesh, stacked: bool = False,
     sh = state_sharding(abstract, mesh, stacked)
     replicated = NamedSharding(mesh, P())
     return jax.jit(fn, in_shardings=(sh,), out_shardings=(sh, replicated),
-                   donate_argnums=(0,) if donate else (), compiler_options=compiler_options)
+                   donate_argnums=(0,) if donate else ())
 
 
 def batch_constraint(mesh: Mesh) -> Callable[[Any, int], Any]:

@@ -38,17 +38,11 @@ class Compiled(NamedTuple):
     batched_train_chunk: Callable
 
 
-# XLA CPU compile time dominates small test runs; backend optimisation level 0 roughly
-# halves it (programs then run ~2x slower, which is cheaper for a few dozen iterations).
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
-
-
 @functools.lru_cache(maxsize=None)
-def compiled_trainer(config: TrainConfig, env: ToyHopEnv = ToyHopEnv(),
-                     fast_compile: bool = True) -> Compiled:
-    """Build and cache jitted functions for ``(config, env)``."""
+def compiled_trainer(config: TrainConfig, env: ToyHopEnv = ToyHopEnv()) -> Compiled:
+    """Build and cache jitted functions for ``(config, env)`` (the test suite compiles them with
+    ``omega.utils.FAST_COMPILE_XLA_FLAGS``, set by tests/conftest.py)."""
     tr = make_trainer(config, env)
-    jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if fast_compile else None)
-    return Compiled(trainer=tr, init=jit(tr.init), train_chunk=jit(tr.train_chunk),
-                    batched_init=jit(jax.vmap(tr.init)),
-                    batched_train_chunk=jit(jax.vmap(tr.train_chunk)))
+    return Compiled(trainer=tr, init=jax.jit(tr.init), train_chunk=jax.jit(tr.train_chunk),
+                    batched_init=jax.jit(jax.vmap(tr.init)),
+                    batched_train_chunk=jax.jit(jax.vmap(tr.train_chunk)))
