@@ -102,6 +102,15 @@
 # with --variants estimation_only,latent_only ... ablation 420 (256 s). Policies: docs/policies/ablation_paper800_gpu_proposed_5runs.npz
 # and ablation_paper800_gpu_est_lat_10runs.npz (docs/results.md, "all 800 iterations"). The next GPU steps: `recipe 570` (above,
 # from the 650-it. file as it is), then the preset from scratch with the off-schedule penalty -2.0, then H = 25.
+# Thirty-first session (2026-12-21): THE RECIPE RAN, one variant per call on one warm H200 (522, 417 and 431 s):
+#   EVAL_RESERVE=60 bash scripts/gpu_study.sh recipe 570, then RECIPE_ARGS="--variants estimation_only" ... recipe 560 and
+#   RECIPE_ARGS="--variants latent_only" ... recipe 540, renaming runs/recipe_{1,2,3} between the calls (a stage whose folder
+#   is done is skipped, so the next variant needs its own folders). The proposed hop locked within 0.3 % of T, 0.049 m/s
+#   nominal / 0.113 randomized (docs/results.md, "the three-stage recipe on one GPU"); policies in
+#   docs/policies/ablation_paper1300_recipe_gpu_{proposed,est,lat}_5runs.npz. From scratch: the preset's first 650 it. with its
+#   tracking stage where the 16-chunk preset has it, `python -m experiments.ablation --preset paper --chunks 13 --env-from
+#   12:rewards.weights.tracking_lin_vel=6.0 --train-only --out runs/p650`, then RECIPE_FROM=runs/p650/policies.npz. Not yet run: the preset from scratch with the off-schedule
+#   penalty -2.0 (above), H = 25.
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.

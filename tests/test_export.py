@@ -316,6 +316,10 @@ DOCS_POLICIES = [
     ("ablation_paper1150_merged_cpu1024_proposed_seed1.npz", 1150, "proposed"),
     ("ablation_paper1550_sym_cpu1024_proposed_seed4.npz", 1550, "proposed"),
     *[(f"ablation_paper1550_h25_cpu1024_proposed_seed{k}.npz", 1550, "proposed") for k in range(5)],  # 25-step window
+    # the preset's 650-it. policies continued by the three-stage recipe to 1,300 it. on the GPU, one file per variant
+    ("ablation_paper1300_recipe_gpu_proposed_5runs.npz", 1300, "proposed"),
+    ("ablation_paper1300_recipe_gpu_est_5runs.npz", 1300, "estimation_only"),
+    ("ablation_paper1300_recipe_gpu_lat_5runs.npz", 1300, "latent_only"),
 ]
 
 
