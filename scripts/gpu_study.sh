@@ -110,7 +110,8 @@
 #   docs/policies/ablation_paper1300_recipe_gpu_{proposed,est,lat}_5runs.npz. From scratch: the preset's first 650 it. with its
 #   tracking stage where the 16-chunk preset has it, `python -m experiments.ablation --preset paper --chunks 13 --env-from
 #   12:rewards.weights.tracking_lin_vel=6.0 --train-only --out runs/p650`, then RECIPE_FROM=runs/p650/policies.npz. Not yet run: the preset from scratch with the off-schedule
-#   penalty -2.0 (above), H = 25.
+#   penalty -2.0 (above), H = 25. Since then `python -m experiments.recipe [--from F] [--variants V]` runs the same stages
+#   as one Python command (from scratch without --from; --train-minutes for all stages, the same command resumes).
 # Everything small that a phase wrote (summaries, JSON, figures, policies.npz, metrics.jsonl,
 # logs; never the checkpoints, which hold every env's state) is tarred into $OUT, split into
 # 15 MiB parts: unpack here with `cat results_*.tgz.* | tar xzf -`.
