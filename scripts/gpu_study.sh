@@ -10,8 +10,8 @@
 #             (default "--chunks 40"); the full preset is ABL_ARGS="" ABL_CHUNKS="" (~17 min of
 #             training on an H100: TRAIN_ONLY=1 in a first call, then the same phase again to finish
 #             and evaluate).
-#   recipe    the three-stage recipe of the CPU probes on the preset's 5 proposed seeds at 4,096 envs, from the
-#             650-iteration policies, resumable across calls (the comment at the phase says more).
+#   recipe    experiments.recipe: the three-stage recipe on the preset's seeds at 4,096 envs, from the 650-iteration
+#             policies, resumable across calls (the comment at the phase says more).
 #   jt        train the joint-target policy of experiments.transfer until the deadline.
 #   ps        train row 3's policy on the closed chain in MJX (experiments.transfer) until the deadline.
 #   combo     two processes side by side on the card (each with 45 % of its memory): the ablation
@@ -142,41 +142,19 @@ case "$PHASE" in
     [ -z "$EVAL_ARG" ] && python -m experiments.plot_training runs/ablation_paper --seeds ${PLOT_SEEDS:-3} 2>&1 | quiet
     pack results_ablation runs/ablation_paper runs/ablation_paper.log ;;
   recipe)
-    # The three-stage CPU recipe that locks the proposed hop to the clock (docs/results.md, the fourth and fifth CPU
-    # probes) on the preset's 5 proposed seeds at its 4,096 envs, from their 650-iteration policies (RECIPE_FROM, the
-    # 15-run file by default: --variants proposed loads its 5 proposed runs by name). The stages, one folder each:
-    #   runs/recipe_1  off-schedule penalty x4, with the preset's tracking stage, to 800 it. (chunk 16)
-    #   runs/recipe_2  + the critic sees v-bar (--widen-critic) and both tracking weights 6.0, --single-stage, to 1,050 it.
-    #   runs/recipe_3  + the smaller PPO steps, to 1,300 it., then both robots' evaluation
-    # A stage whose folder already holds its last chunk is skipped and one cut by the deadline resumes its folder, so the
-    # same call again on a warm machine (ignored paths stay) goes on where this one stopped. Estimate for one H100
-    # (not measured): 13 chunks of 5 x 4,096 envs at ~1 M env steps/s, ~25 s each, + 3 compiles: ~8 min.
-    # RECIPE_ARGS adds arguments to every stage (a CPU check: RECIPE_ARGS="--seeds 1 --envs 16 --eval-robot nominal").
+    # The three-stage recipe that locks the proposed hop to the clock (docs/results.md, "The paper preset + the three-stage
+    # recipe on one GPU") on the preset's 5 seeds at its 4,096 envs, from their 650-iteration policies (RECIPE_FROM, the
+    # 15-run file by default), by experiments.recipe: one folder per stage in runs/recipe (osc to 800 it., vmean to 1,050,
+    # fine to 1,300 and both robots' evaluation). A stage already done is skipped and one cut by the deadline resumes, so
+    # the same call again on a warm machine (ignored paths stay) goes on where this one stopped. RECIPE_ARGS goes to
+    # experiments.recipe (e.g. --variants proposed; the thirty-first session's calls ran one variant each, ~420-520 s on
+    # an H200, with this phase's earlier shell version of the same stages, commit a431711, folders runs/recipe_{1,2,3}).
     FROM=${RECIPE_FROM:-docs/policies/ablation_paper650_gpu_15runs.npz}
-    CHUNK_IT=$(python -c "from experiments.common import PRESETS; print(PRESETS['paper']['iterations_per_chunk'])" | tail -n 1)  # read, not copied; tail: the import prints warp notes
-    OSC="--env rewards.weights.off_schedule_contact=-2.0"
-    VM="--env critic_vel_mean=True --env rewards.weights.tracking_lin_vel=6.0 --env rewards.weights.tracking_mean_lin_vel=6.0"
-    FINE="--train ppo.desired_kl=0.005 --train ppo.max_lr=1e-3 --train ppo.entropy_coef=0.003"
-    done_to() {  # the iteration that a stage folder's last call reached (0: none yet)
-      python -c "import json, pathlib, sys; p = pathlib.Path(sys.argv[1]) / 'timing.jsonl'; \
-L = [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.is_file() else []; print(L[-1]['iterations_after'] if L else 0)" "$1"
-    }
-    stage() {  # OUT INIT LAST_CHUNK ARGS...: train (or resume) OUT to LAST_CHUNK x 50 iterations within the deadline
-      local out=$1 init=$2 last=$3; shift 3
-      if [ "$(done_to "$out")" -ge $(( last * CHUNK_IT )) ]; then log "recipe: $out is at chunk $last already"; return 0; fi
-      [ -f "$init" ] || { log "recipe: $init missing (the stage before did not end), stopping"; return 1; }
-      local min=$(python -c "m = ($(left) - ${EVAL_RESERVE:-60}) / 60; print(f'{m:.2f}' if m >= 1 else '')")  # empty: < 1 min
-      [ -n "$min" ] || { log "recipe: less than a minute left, stopping before $out"; return 1; }
-      log "recipe: $out from $init to chunk $last for $min min"
-      python -m experiments.ablation --preset paper --variants proposed ${RECIPE_ARGS:-} --init-from "$init" --chunks "$last" \
-        "$@" --out "$out" --train-minutes "$min" 2>&1 | quiet | tee -a "$out.log"
-      [ "$(done_to "$out")" -ge $(( last * CHUNK_IT )) ] || { log "recipe: $out stopped at iteration $(done_to "$out") (deadline)"; return 1; }
-    }
-    stage runs/recipe_1 "$FROM" 16 $OSC --train-only &&
-      stage runs/recipe_2 runs/recipe_1/policies.npz 21 $OSC $VM --widen-critic --single-stage --train-only &&
-      stage runs/recipe_3 runs/recipe_2/policies.npz 26 $OSC $VM $FINE --single-stage &&
-      python -m experiments.plot_training runs/recipe_3 --seeds ${PLOT_SEEDS:-5} 2>&1 | quiet
-    pack results_recipe runs/recipe_1 runs/recipe_2 runs/recipe_3 runs/recipe_*.log ;;
+    MIN=$(python -c "m = ($(left) - ${EVAL_RESERVE:-60}) / 60; print(f'{max(m, 1.0):.2f}')")
+    log "recipe from $FROM (${RECIPE_ARGS:-all variants}) for $MIN min"
+    python -m experiments.recipe --from "$FROM" ${RECIPE_ARGS:-} --out runs/recipe --train-minutes "$MIN" 2>&1 | quiet | tee -a runs/recipe.log
+    [ -f runs/recipe/fine/eval.json ] && python -m experiments.plot_training runs/recipe/fine --seeds ${PLOT_SEEDS:-5} 2>&1 | quiet
+    pack results_recipe runs/recipe runs/recipe.log ;;
   jt)
     MIN=$(python -c "print(max(1.0, ($(left) - 40) / 60))")
     log "joint-target policy for $MIN min"
