@@ -18,8 +18,9 @@ Stages (OUT/<name>):
   fine    to chunk 26 (1,300 it.): + smaller PPO steps; then the evaluation on both robots (eval.csv,
           heatmaps, summary.md in OUT/fine) unless --train-only
 
-A stage whose folder has reached its last chunk is skipped, and one cut by --train-minutes (a budget
-for the whole command) resumes its own folder, so the same command again goes on where it stopped.
+A stage whose folder has reached its last chunk is skipped (the last one is evaluated if it has not been,
+e.g. after --train-only), and one cut by --train-minutes (a budget for the whole command) resumes its own
+folder, so the same command again goes on where it stopped.
 Arguments this command does not know (e.g. ``--eval-robot nominal``, ``--env NAME=VALUE``) go to every
 stage. OUT/recipe.json records each stage's iterations and training seconds (summed over calls).
 """
@@ -36,6 +37,7 @@ from experiments.common import PRESETS, preset_env_from
 
 PRESET = "paper"  # the recipe's chunk numbers and networks are the paper preset's
 TIMING_FILE = "timing.jsonl"  # written by experiments.ablation, one line per call
+EVAL_FILE = "eval.json"  # written by experiments.ablation's evaluation
 # The stages' settings (chosen; docs/results.md, the CPU probes that found them, and the GPU run):
 OFF_SCHEDULE = ("--env", "rewards.weights.off_schedule_contact=-2.0")  # x4 the default -0.5
 VEL_MEAN = ("--env", "critic_vel_mean=True", "--env", "rewards.weights.tracking_lin_vel=6.0",
@@ -120,6 +122,10 @@ def main(argv=None) -> dict:
         target = st.last_chunk * ipc
         if iterations_done(folder) >= target:
             print(f"[recipe] stage {i + 1}/{len(plan)} {st.name}: at iteration {target} already", flush=True)
+            if st.evaluate and not a.train_only and not (folder / EVAL_FILE).is_file():  # trained with --train-only before
+                print(f"[recipe] stage {st.name}: evaluating its checkpoint", flush=True)
+                ablation.main(common + list(st.args) + passthrough + ["--chunks", str(st.last_chunk), "--out", str(folder),
+                                                                      "--eval-only"])
         else:
             if init is not None and not Path(init).is_file():
                 raise SystemExit(f"[recipe] stage {st.name}: {init} missing (the stage before did not end)")

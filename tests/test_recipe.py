@@ -27,6 +27,10 @@ class FakeAblation:
         self.calls.append(list(argv))
         out = Path(_flag(argv, "--out")[0])
         out.mkdir(parents=True, exist_ok=True)
+        if "--train-only" not in argv:  # the evaluation's file (an --eval-only call writes nothing else)
+            (out / recipe.EVAL_FILE).write_text("{}")
+        if "--eval-only" in argv:
+            return
         target = int(_flag(argv, "--chunks")[0]) * self.ipc
         minutes = _flag(argv, "--train-minutes")
         if self.stop_below_min is not None and minutes and float(minutes[0]) < self.stop_below_min:
@@ -85,6 +89,26 @@ def test_from_a_policies_file_and_resume_after_the_budget(tmp_path, monkeypatch)
     assert [Path(_flag(c, "--out")[0]).name for c in fake.calls[1:]] == ["osc", "vmean", "fine"]
     assert rec["finished"] and [s["iterations_after"] for s in rec["stages"]] == [32, 42, 52]
     assert rec["stages"][0]["train_seconds"] == pytest.approx(3.0)  # the cut call and the resumed one
+
+
+def test_evaluates_a_last_stage_trained_with_train_only(tmp_path, monkeypatch):
+    start = tmp_path / "p650.npz"
+    start.write_bytes(b"stand-in")
+    fake = FakeAblation(ipc=50)
+    monkeypatch.setattr(ablation, "main", fake)
+    recipe.main(["--out", str(tmp_path / "r"), "--from", str(start), "--train-only"])
+    assert len(fake.calls) == 3 and all("--train-only" in c for c in fake.calls)
+    assert not (tmp_path / "r" / "fine" / recipe.EVAL_FILE).exists()
+    # without --train-only: no training, one evaluation of the last stage's folder with its settings
+    fake.calls.clear()
+    recipe.main(["--out", str(tmp_path / "r"), "--from", str(start)])
+    assert len(fake.calls) == 1 and "--eval-only" in fake.calls[0] and "--train-only" not in fake.calls[0]
+    assert Path(_flag(fake.calls[0], "--out")[0]).name == "fine"
+    assert "ppo.desired_kl=0.005" in _flag(fake.calls[0], "--train")
+    # and again: evaluated already, nothing to do
+    fake.calls.clear()
+    recipe.main(["--out", str(tmp_path / "r"), "--from", str(start)])
+    assert fake.calls == []
 
 
 def test_boundary_errors(tmp_path, monkeypatch):
