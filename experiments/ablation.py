@@ -274,6 +274,7 @@ def plot_heatmaps(out_dir: Path, per_variant: dict, speeds, periods, env_cfg, su
 
 
 TIMING_FILE = "timing.jsonl"
+EVAL_FILE = "eval.json"  # the evaluation's tables and summaries (experiments.recipe looks for it)
 
 
 def parse_env_from(specs, num_chunks: int):
@@ -432,7 +433,7 @@ def main(argv=None):
         files.append(f"eval{ROBOT_SUFFIX[robot]}.csv")
         figs += plot_heatmaps(out, per_variant, speeds, periods, env.config, ROBOT_SUFFIX[robot], robot)
     first = robots[0]  # the top-level summary of eval.json: the randomized robot's unless only the nominal ran
-    write_json(out / "eval.json", {"speeds": speeds, "periods": periods, "runs": runs, "summary_robot": first,
+    write_json(out / EVAL_FILE, {"speeds": speeds, "periods": periods, "runs": runs, "summary_robot": first,
                                    "summary": tables[first][2], "ranking_by_id_speed_error": tables[first][3],
                                    "by_robot": {r: {"summary": t[2], "ranking_by_id_speed_error": t[3]} for r, t in tables.items()},
                                    "train_seconds": t_train, "total_seconds": t_total, "study_seconds_all_calls": t_study,

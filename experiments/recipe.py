@@ -33,11 +33,12 @@ import json
 import time
 from pathlib import Path
 
+from experiments import ablation  # first: it sets the CPU-safe XLA flags before JAX starts
+from experiments.ablation import EVAL_FILE, TIMING_FILE
 from experiments.common import PRESETS, preset_env_from
+from omega.api import POLICIES_FILE
 
 PRESET = "paper"  # the recipe's chunk numbers and networks are the paper preset's
-TIMING_FILE = "timing.jsonl"  # written by experiments.ablation, one line per call
-EVAL_FILE = "eval.json"  # written by experiments.ablation's evaluation
 # The stages' settings (chosen; docs/results.md, the CPU probes that found them, and the GPU run):
 OFF_SCHEDULE = ("--env", "rewards.weights.off_schedule_contact=-2.0")  # x4 the default -0.5
 VEL_MEAN = ("--env", "critic_vel_mean=True", "--env", "rewards.weights.tracking_lin_vel=6.0",
@@ -102,8 +103,6 @@ def main(argv=None) -> dict:
         raise SystemExit(f"[recipe] --from: no policies file {a.init_from!r}")
     if a.train_minutes is not None and a.train_minutes <= 0:
         raise SystemExit(f"[recipe] --train-minutes must be > 0, got {a.train_minutes}")
-    from experiments import ablation  # after the argument checks: importing it starts JAX
-
     ipc = a.iterations_per_chunk or PRESETS[PRESET]["iterations_per_chunk"]
     common = ["--preset", PRESET]
     for flag, value in (("--variants", a.variants), ("--seeds", a.seeds), ("--envs", a.envs),
@@ -120,16 +119,15 @@ def main(argv=None) -> dict:
     for i, st in enumerate(plan):
         folder = out / st.name
         target = st.last_chunk * ipc
+        argv_st = common + list(st.args) + passthrough + ["--chunks", str(st.last_chunk), "--out", str(folder)]
         if iterations_done(folder) >= target:
             print(f"[recipe] stage {i + 1}/{len(plan)} {st.name}: at iteration {target} already", flush=True)
             if st.evaluate and not a.train_only and not (folder / EVAL_FILE).is_file():  # trained with --train-only before
                 print(f"[recipe] stage {st.name}: evaluating its checkpoint", flush=True)
-                ablation.main(common + list(st.args) + passthrough + ["--chunks", str(st.last_chunk), "--out", str(folder),
-                                                                      "--eval-only"])
+                ablation.main(argv_st + ["--eval-only"])
         else:
             if init is not None and not Path(init).is_file():
                 raise SystemExit(f"[recipe] stage {st.name}: {init} missing (the stage before did not end)")
-            argv_st = common + list(st.args) + passthrough + ["--chunks", str(st.last_chunk), "--out", str(folder)]
             if init is not None:
                 argv_st += ["--init-from", str(init)]
             if budget_s is not None:
@@ -149,7 +147,7 @@ def main(argv=None) -> dict:
                       "the same command resumes", flush=True)
                 finished = False
                 break
-        init = folder / "policies.npz"
+        init = folder / POLICIES_FILE
     record = {
         "preset": PRESET, "from": a.init_from, "finished": finished, "iterations_per_chunk": ipc,
         "stages": [{"name": st.name, "last_chunk": st.last_chunk, "args": list(st.args),
