@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional, Sequence, Tuple
 
-from omega.agents.config import PPOConfig, TrainConfig
+from omega.agents.config import CurriculumConfig, PPOConfig, TrainConfig
 from omega.agents.train import SCHEDULED_PPO_FIELDS, Schedule
 from omega.agents.variants import VARIANTS
 from omega.physics.config import (
@@ -282,7 +282,16 @@ PAPER = Preset(
     name="paper",
     env=_PAPER_ENV,
     # 4,096 envs x 24 steps x 800 iterations = 79 M env steps per run (chosen).
-    train=TrainConfig(num_envs=4096, num_steps=24, iterations_per_chunk=50, num_chunks=16, ppo=PPOConfig()),
+    train=TrainConfig(
+        num_envs=4096,
+        num_steps=24,
+        iterations_per_chunk=50,
+        num_chunks=16,
+        ppo=PPOConfig(),
+        # Chosen: the randomization starts at the modelled robot and widens by 1 % of its ranges
+        # after each iteration in which 30 % of the ended episodes lasted the full 20 s.
+        curriculum=CurriculumConfig(start=0.0, survival=0.3, step=0.01),
+    ),
     eval=EvalConfig(progress_every=1),
     seeds=5,
     stages=_PAPER_STAGES,

@@ -10,13 +10,14 @@ See docs/agents.md. Main entry points:
 """
 
 from omega.agents.checkpoint import load_checkpoint
-from omega.agents.config import EstimatorConfig, NetworkConfig, PPOConfig, TrainConfig
+from omega.agents.config import CurriculumConfig, EstimatorConfig, NetworkConfig, PPOConfig, TrainConfig
 from omega.agents.gae import compute_gae
 from omega.agents.runner import TrainingDiverged, run_training
 from omega.agents.train import Trainer, TrainState, make_train, make_trainer
 from omega.agents.variants import VARIANTS, variant_array
 
 __all__ = [
+    "CurriculumConfig",
     "EstimatorConfig",
     "NetworkConfig",
     "PPOConfig",

@@ -142,6 +142,32 @@ class EstimatorConfig:
 
 RESET_MODES = ("per_step", "per_rollout")  # TrainConfig.reset_mode
 
+# The env-state info entry that holds an env's difficulty level in [0, 1] where the env has one
+# (HopperEnv: the domain randomization's scale); such an env restarts episodes at that level
+# (``reset(key, level)``).
+CURRICULUM_INFO_KEY = "curriculum_level"
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumConfig:
+    """A performance-gated curriculum on the env's difficulty level (``CURRICULUM_INFO_KEY``).
+
+    Each run starts at level ``start``; after every iteration in which the run's training survival
+    rate (timeouts among the episodes that ended) is at least ``survival``, its level rises by
+    ``step``, up to 1. Episodes started since then are drawn at the new level. ``step`` = 0 turns
+    it off (the env's own level, 1 for HopperEnv). The level is part of the env state, so a
+    resumed run goes on at its level; the metric ``curriculum_level`` is the level of each
+    iteration's rollout.
+    """
+
+    start: float = 1.0
+    survival: float = 0.3
+    step: float = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        return self.step > 0.0
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -169,6 +195,7 @@ class TrainConfig:
         ``auto_reset``; the env must have both): each new episode still starts from an
         independent draw of the same distribution, except that an env whose episode ends twice
         in one rollout (num_steps policy steps) restarts both times from the same draw.
+      curriculum: the difficulty curriculum (:class:`CurriculumConfig`; off by default).
       network, ppo, estimator: sub-configs.
     """
 
@@ -180,6 +207,7 @@ class TrainConfig:
     obs_clip: float | None = 10.0
     value_pass: str = "after_rollout"
     reset_mode: str = "per_step"
+    curriculum: CurriculumConfig = CurriculumConfig()
     network: NetworkConfig = NetworkConfig()
     ppo: PPOConfig = PPOConfig()
     estimator: EstimatorConfig = EstimatorConfig()
@@ -220,6 +248,11 @@ class TrainConfig:
             raise ValueError(f"value_pass must be 'after_rollout' or 'per_step', got {self.value_pass!r}")
         if self.reset_mode not in RESET_MODES:
             raise ValueError(f"reset_mode must be one of {RESET_MODES}, got {self.reset_mode!r}")
+        c = self.curriculum
+        for name in ("start", "survival", "step"):
+            v = getattr(c, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0.0 <= v <= 1.0:
+                raise ValueError(f"curriculum.{name} must be a number in [0, 1], got {v!r}")
         if self.ppo.lr_schedule not in ("fixed", "adaptive"):
             raise ValueError(f"lr_schedule must be 'fixed' or 'adaptive', got {self.ppo.lr_schedule!r}")
         if not self.ppo.symmetry_coef >= 0.0:

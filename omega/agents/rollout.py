@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from omega.agents import distributions
-from omega.agents.config import TrainConfig
+from omega.agents.config import CURRICULUM_INFO_KEY, TrainConfig
 from omega.agents.networks import Networks, policy_forward
 from omega.agents.normalization import ObsStats, normalize_leaf, normalize_obs
 from omega.agents.types import Transition
@@ -48,7 +48,8 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
     With ``config.reset_mode == "per_rollout"`` the episodes that end during the rollout restart
     from ``vmap(env.reset)`` of ``jax.random.split(k_reset, num_envs)``, computed once before the
     loop, where ``k_reset, key = jax.random.split(key)`` (the env needs ``step_no_reset`` and
-    ``auto_reset``); with "per_step", ``env.step`` resets by itself.
+    ``auto_reset``), at each env's ``info[CURRICULUM_INFO_KEY]`` level where the env keeps one;
+    with "per_step", ``env.step`` resets by itself.
     """
     per_rollout = config.reset_mode == "per_rollout"
     if per_rollout and not (hasattr(env, "step_no_reset") and hasattr(env, "auto_reset")):
@@ -63,7 +64,11 @@ def make_rollout(env: Any, nets: Networks, config: TrainConfig) -> Callable:
     def rollout(params, obs_stats: ObsStats, variant, env_state, tracker: EpisodeTracker, key):
         if per_rollout:  # one reset per env for the whole rollout (TrainConfig.reset_mode)
             k_reset, key = jax.random.split(key)
-            fresh = jax.vmap(env.reset)(jax.random.split(k_reset, env_state.done.shape[0]))
+            keys = jax.random.split(k_reset, env_state.done.shape[0])
+            if CURRICULUM_INFO_KEY in env_state.info:
+                fresh = jax.vmap(env.reset)(keys, env_state.info[CURRICULUM_INFO_KEY])
+            else:
+                fresh = jax.vmap(env.reset)(keys)
             step_no_reset, auto_reset = jax.vmap(env.step_no_reset), jax.vmap(env.auto_reset)
             env_step = lambda s, a: auto_reset(step_no_reset(s, a), fresh)  # noqa: E731
         else:  # env.step resets by itself, at every step

@@ -121,7 +121,9 @@ def format_progress(
         f"{head}chunk {chunk + 1}/{num_chunks} | it {int(s['iteration'])} | "
         f"steps {int(s['env_steps'])} | {steps_per_s:,.0f} steps/s | "
         f"return {s['episode_return']:.3f} | ep len {s['episode_length']:.1f} | "
-        f"survival {s['survival_rate']:.2f} | reward {s['mean_reward']:.4f} | "
+        f"survival {s['survival_rate']:.2f} | "
+        + (f"level {s['curriculum_level']:.2f} | " if "curriculum_level" in s else "")
+        + f"reward {s['mean_reward']:.4f} | "
         f"pol {s['loss/policy']:.4f} val {s['loss/value']:.4f} ent {s['loss/entropy']:.3f} "
         f"vel {s['loss/velocity']:.4f} con {s['loss/contact']:.4f} "
         f"rec {s['loss/reconstruction']:.4f} kl_z {s['loss/kl_latent']:.3f} "

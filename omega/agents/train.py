@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from omega.agents.config import TrainConfig
+from omega.agents.config import CURRICULUM_INFO_KEY, TrainConfig
 from omega.agents.gae import compute_gae
 from omega.agents.losses import MirrorInputs, masked_mean, total_loss
 from omega.agents.networks import Networks, init_params, make_networks
@@ -168,7 +168,9 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None, schedule:
     (axis 1 = samples), e.g. ``omega.agents.sharding.batch_constraint(mesh)``, so that each device
     computes the gradient of its share of a minibatch (see docs/multi_device.md).
     ``schedule``, optional: PPO coefficients and reward weights by iteration (:class:`Schedule`);
-    the metric ``schedule_stage`` is the stage each iteration trained with.
+    the metric ``schedule_stage`` is the stage each iteration trained with. ``config.curriculum``
+    (:class:`omega.agents.config.CurriculumConfig`) raises the env's difficulty level by the runs'
+    survival; the metric ``curriculum_level`` is each iteration's.
     """
     config.validate()
     if schedule is not None:
@@ -189,12 +191,22 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None, schedule:
             f"(omega.physics.mirror); {type(env).__name__} has none"
         )
     use_sym = ppo.symmetry_coef > 0
+    curriculum = config.curriculum
+    if curriculum.enabled and CURRICULUM_INFO_KEY not in jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info:
+        raise ValueError(
+            f"curriculum.step = {curriculum.step} needs an env that keeps a difficulty level in "
+            f"info[{CURRICULUM_INFO_KEY!r}] and takes it in reset(key, level); {type(env).__name__} has none"
+        )
 
     def init(key: jax.Array, variant) -> TrainState:
         key = _raw_key(key)
         k_params, k_env, k_rng = jax.random.split(key, 3)
         params = init_params(nets, k_params)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
+        if curriculum.enabled:
+            level = jnp.full((N,), curriculum.start, jnp.float32)
+            env_state = jax.vmap(env.reset)(jax.random.split(k_env, N), level)
+        else:
+            env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
         state = TrainState(
             params=params,
             policy_opt_state=policy_tx.init(_subtree(params, POLICY_KEYS)),
@@ -328,6 +340,12 @@ def make_trainer(config: TrainConfig, env: Any, batch_constraint=None, schedule:
             "finite": finite,
             "schedule_stage": stage,
         }
+        if curriculum.enabled:  # the next rollout's level: raised where this one survived enough
+            level = env_state.info[CURRICULUM_INFO_KEY]
+            metrics["curriculum_level"] = jnp.mean(level)
+            up = (n_done > 0) & (metrics["survival_rate"] >= curriculum.survival)
+            level = jnp.where(up, jnp.minimum(level + curriculum.step, 1.0), level)
+            env_state = env_state.replace(info={**env_state.info, CURRICULUM_INFO_KEY: level})
         for k, v in stats.items():
             if k.startswith("env/"):
                 metrics[k] = masked_mean(v, valid)

@@ -31,6 +31,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from omega.agents.config import CURRICULUM_INFO_KEY
 from omega.kin import (
     DEFAULT_TEMPLATE,
     ParallelLeg,
@@ -46,7 +47,7 @@ from omega.kin.geometry import DEFAULT_LEG
 from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
 from omega.physics import robot as rb
-from omega.physics.config import EVENT_TERMS, UNIT_METRIC_PREFIX, EnvConfig, validate
+from omega.physics.config import EVENT_TERMS, UNIT_METRIC_PREFIX, EnvConfig, RandomizationConfig, validate
 from omega.physics.mirror import hopper_mirror
 from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
@@ -256,30 +257,37 @@ class HopperEnv:
 
     # ------------------------------------------------------------------ sampling
 
-    def _sample_params(self, key) -> EpisodeParams:
-        cfg, rz = self.config, self.config.randomization
+    def _sample_params(self, key, level=1.0) -> EpisodeParams:
+        """One episode's draw. ``level`` in [0, 1] scales every randomization range toward the
+        modelled robot (RandomizationConfig.off()): 0 draws the modelled robot, 1 the ranges."""
+        cfg, rz, off = self.config, self.config.randomization, RandomizationConfig.off()
+
+        def span(name: str):
+            (lo, hi), o = getattr(rz, name), getattr(off, name)[0]
+            return o + level * (lo - o), o + level * (hi - o)
+
         ks = jax.random.split(key, 14)
         m = self.mjx_model
         mass = m.body_mass
         base = self.index.base_body
-        mass_scale = _uniform(ks[0], rz.base_mass_scale)
+        mass_scale = _uniform(ks[0], span("base_mass_scale"))
         mass = mass.at[base].multiply(mass_scale)
-        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], rz.link_mass_scale, (len(self._link_bodies),)))
-        ipos = m.body_ipos.at[base].add(_uniform(ks[2], rz.com_offset_m, (3,)))
+        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], span("link_mass_scale"), (len(self._link_bodies),)))
+        ipos = m.body_ipos.at[base].add(_uniform(ks[2], span("com_offset_m"), (3,)))
         kn = jax.random.split(jax.random.fold_in(key, 1), 4)  # the draws added later, apart from the first 14
-        inertia = m.body_inertia[base] * _uniform(kn[0], rz.base_inertia_scale, (3,))
+        inertia = m.body_inertia[base] * _uniform(kn[0], span("base_inertia_scale"), (3,))
         inertia = jnp.minimum(inertia, jnp.sum(inertia) - inertia)  # triangle inequality: clips the largest
         inertia = m.body_inertia.at[base].set(inertia)
         dofs, n_dofs = self._driven_dofs, len(self._driven_dofs)
-        armature = m.dof_armature.at[dofs].multiply(_uniform(kn[1], rz.armature_scale, (n_dofs,)))
-        damping = m.dof_damping.at[dofs].multiply(_uniform(kn[2], rz.damping_scale, (n_dofs,)))
-        fr = _uniform(ks[3], rz.friction)
+        armature = m.dof_armature.at[dofs].multiply(_uniform(kn[1], span("armature_scale"), (n_dofs,)))
+        damping = m.dof_damping.at[dofs].multiply(_uniform(kn[2], span("damping_scale"), (n_dofs,)))
+        fr = _uniform(ks[3], span("friction"))
         # MuJoCo (and MJX) use the larger of the two geoms' coefficients for a contact of equal
         # priority, so the sampled value goes on the foot and on the floor alike: set on the foot
         # alone, any value below the floor's 1.0 was silently raised to 1.0.
         contact_geoms = jnp.array([self.index.foot_geom, self.index.floor_geom])
         friction = m.geom_friction.at[contact_geoms, 0].set(fr)
-        leg_scale = _uniform(ks[4], rz.leg_length_scale, (2,))
+        leg_scale = _uniform(ks[4], span("leg_length_scale"), (2,))
         leg = ParallelLeg(
             r=DEFAULT_LEG.r,
             D=DEFAULT_LEG.D * leg_scale[0],
@@ -287,6 +295,7 @@ class HopperEnv:
             q_min=DEFAULT_LEG.q_min,
             q_max=DEFAULT_LEG.q_max,
         )
+        lat_lo, lat_hi = (jnp.floor(x + 0.5).astype(jnp.int32) for x in span("latency_substeps"))
         vy_range = (0.0, 0.0) if cfg.planar else cfg.cmd_vy_range
         command = jnp.stack([_uniform(ks[5], cfg.cmd_vx_range), _uniform(ks[6], vy_range)])
         if self.hfield is None:
@@ -301,12 +310,12 @@ class HopperEnv:
             dof_armature=armature,
             dof_damping=damping,
             geom_friction=friction,
-            motor_strength=_uniform(ks[8], rz.motor_strength, (3,)),
-            kp=cfg.kp * _uniform(ks[9], rz.kp_scale, (3,)),
-            kd=cfg.kd * _uniform(ks[10], rz.kd_scale, (3,)),
-            latency=jax.random.randint(ks[11], (), rz.latency_substeps[0], rz.latency_substeps[1] + 1),
-            noise_scale=_uniform(ks[12], rz.obs_noise_scale),
-            imu_tilt=_uniform(kn[3], rz.imu_tilt_rad, (2,)),
+            motor_strength=_uniform(ks[8], span("motor_strength"), (3,)),
+            kp=cfg.kp * _uniform(ks[9], span("kp_scale"), (3,)),
+            kd=cfg.kd * _uniform(ks[10], span("kd_scale"), (3,)),
+            latency=jax.random.randint(ks[11], (), lat_lo, lat_hi + 1),
+            noise_scale=_uniform(ks[12], span("obs_noise_scale")),
+            imu_tilt=_uniform(kn[3], span("imu_tilt_rad"), (2,)),
             leg=leg,
             command=command,
             period=_uniform(ks[13], cfg.period_range),
@@ -329,12 +338,14 @@ class HopperEnv:
 
     # ------------------------------------------------------------------ reset / step
 
-    def reset(self, key: jnp.ndarray) -> EnvState:
+    def reset(self, key: jnp.ndarray, level=1.0) -> EnvState:
         """Start an episode: new randomized parameters, command, terrain tile; the robot just above
-        the ground with its motors at the nominal pose."""
+        the ground with its motors at the nominal pose. ``level`` in [0, 1]: the randomization's
+        scale (see :meth:`_sample_params`), kept in ``info[CURRICULUM_INFO_KEY]``; the automatic
+        reset of :meth:`step` restarts at the level the ended episode had."""
         cfg = self.config
         k_par, k_pose, k_obs, k_next = jax.random.split(key, 4)
-        params = self._sample_params(k_par)
+        params = self._sample_params(k_par, level)
         kp = jax.random.split(k_pose, 3)
         tilt = cfg.init_tilt_rad
         roll = jax.random.uniform(kp[0], (), minval=-tilt, maxval=tilt)
@@ -367,6 +378,7 @@ class HopperEnv:
             "nonfinite": zero,
             "final_obs": obs,
             "vel_mean": vel_mean,
+            CURRICULUM_INFO_KEY: jnp.asarray(level, jnp.float32),
             **extras,
         }
         return EnvState(
@@ -609,6 +621,7 @@ class HopperEnv:
             "nonfinite": 1.0 - finite.astype(jnp.float32),
             "final_obs": obs,
             "vel_mean": vel_mean,
+            CURRICULUM_INFO_KEY: state.info[CURRICULUM_INFO_KEY],
             **ex,
         }
         return obs, history, info
@@ -729,4 +742,4 @@ class HopperEnv:
         use instead); ``info['final_obs']`` keeps the last observation of the ended episode (for
         bootstrapping on timeouts)."""
         nxt = self.step_no_reset(state, action)
-        return self.auto_reset(nxt, self.reset(nxt.rng))
+        return self.auto_reset(nxt, self.reset(nxt.rng, nxt.info[CURRICULUM_INFO_KEY]))

@@ -27,7 +27,7 @@ import numpy as np
 
 from omega.agents.critic_input import widen_critic_input
 from omega.agents.history_input import encoder_history_len, widen_encoder_history
-from omega.agents.runner import PROGRESS_FILE, run_stages
+from omega.agents.runner import METRICS_FILE, PROGRESS_FILE, run_stages
 from omega.agents.train import make_trainer
 from omega.api import POLICIES_FILE, load_policy, policy_meta, read_policy_meta, save_policies
 from omega.evaluation import make_evaluator, make_policy
@@ -183,6 +183,20 @@ def criteria_first_met(rows: Sequence[dict], runs) -> Dict[str, Dict[str, Option
                 ]
                 firsts.append(min(ok) if ok else None)
             out[v][name] = None if None in firsts or not firsts else max(firsts)
+    return out
+
+
+def curriculum_levels(rows: Sequence[dict], runs) -> Dict[str, Dict[str, Any]]:
+    """Per run (``variant/seed``), the curriculum level of its last logged iteration and the first
+    iteration trained at level 1 (None: never), from the training metrics' rows; {} without a
+    curriculum."""
+    out: Dict[str, Dict[str, Any]] = {}
+    for i, (v, seed) in enumerate(runs):
+        mine = [r for r in rows if r.get("run") == i and r.get("curriculum_level") is not None]
+        if mine:
+            full = [r["iteration"] for r in mine if r["curriculum_level"] >= 1.0 - 1e-6]
+            last = max(mine, key=lambda r: r["iteration"])
+            out[f"{v}/{seed}"] = {"final": last["curriculum_level"], "full_at": min(full) if full else None}
     return out
 
 
@@ -750,6 +764,10 @@ def _run_locked(
     if progress_file.is_file():
         rows = [json.loads(x) for x in progress_file.read_text().splitlines() if x.strip()]
         result["criteria_first_met"] = criteria_first_met(rows, runs)
+    metrics_file = out / "train" / METRICS_FILE
+    if metrics_file.is_file() and preset.train.curriculum.enabled:
+        rows = [json.loads(x) for x in metrics_file.read_text().splitlines() if x.strip()]
+        result["curriculum"] = curriculum_levels(rows, runs)
     if "proposed" in preset.variants:
         result["acceptance"] = ablation_acceptance(result)
     write_json(out / EVAL_FILE, result)
@@ -776,6 +794,17 @@ def _run_locked(
             + "; ".join(
                 f"{v}: " + ", ".join(f"{c} at {it if it is not None else 'never'}" for c, it in cm.items())
                 for v, cm in result["criteria_first_met"].items()
+            )
+            + "."
+        )
+    if result.get("curriculum"):
+        note = (
+            (note + "\n\n" if note else "")
+            + "Randomization curriculum (level 1: the full training ranges), per run, the level at the end "
+            "and the first iteration at level 1: "
+            + "; ".join(
+                f"{r} {c['final']:.2f} ({'never' if c['full_at'] is None else 'it ' + str(c['full_at'])})"
+                for r, c in result["curriculum"].items()
             )
             + "."
         )

@@ -1,0 +1,117 @@
+"""The difficulty curriculum (omega.agents.config.CurriculumConfig): HopperEnv's randomization
+level against envs built with the scaled ranges, and the trainer's gate against the survival
+rates it logged."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega.agents.config import CURRICULUM_INFO_KEY, CurriculumConfig
+from omega.agents.testing import small_config
+from omega.agents.toy_env import ToyHopEnv, ToyState
+from omega.agents.train import make_trainer
+from omega.agents.variants import VARIANTS
+from omega.physics.config import EnvConfig, RandomizationConfig
+from omega.physics.env import HopperEnv
+
+RANDOMIZED = ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "kp", "kd")
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelToyEnv(ToyHopEnv):
+    """The toy env with a difficulty level: commands drawn from ``level`` × its range."""
+
+    def reset(self, key, level=1.0) -> ToyState:
+        s = super().reset(key)
+        level = jnp.asarray(level, jnp.float32)
+        return s.replace(command=level * s.command, info={**s.info, CURRICULUM_INFO_KEY: level})
+
+    def step_no_reset(self, state, action):
+        s = super().step_no_reset(state, action)
+        return s.replace(info={**s.info, CURRICULUM_INFO_KEY: state.info[CURRICULUM_INFO_KEY]})
+
+    def step(self, state, action):
+        k_reset = jax.random.split(state.rng, 3)[1]
+        nxt = self.step_no_reset(state, action)
+        return self.auto_reset(nxt, self.reset(k_reset, state.info[CURRICULUM_INFO_KEY]))
+
+
+def _scaled(rz: RandomizationConfig, level: float) -> RandomizationConfig:
+    """Every range of ``rz`` scaled toward the modelled robot (off()) by ``level``, by hand."""
+    off = RandomizationConfig.off()
+    out = {}
+    for f in dataclasses.fields(rz):
+        (lo, hi), o = getattr(rz, f.name), getattr(off, f.name)[0]
+        out[f.name] = (o + level * (lo - o), o + level * (hi - o))
+    out["latency_substeps"] = tuple(int(np.floor(x + 0.5)) for x in out["latency_substeps"])
+    return RandomizationConfig(**out)
+
+
+@pytest.fixture(scope="module")
+def hopper():
+    return HopperEnv(EnvConfig(planar=True))
+
+
+@pytest.mark.parametrize("level", [0.0, 0.5])
+def test_a_level_draws_what_the_scaled_ranges_draw(hopper, level):
+    """reset(key, level) gives the episode parameters of an env configured with the scaled ranges
+    (same key, so the same uniform draws); level 0 is the modelled robot."""
+    scaled = HopperEnv(dataclasses.replace(hopper.config, randomization=_scaled(hopper.config.randomization, level)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    a = jax.vmap(lambda k: hopper.reset(k, level))(keys).params
+    b = jax.vmap(scaled.reset)(keys).params
+    for name in RANDOMIZED + ("latency", "noise_scale", "friction_value", "mass_scale"):
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-7)
+    if level == 0.0:
+        off = HopperEnv(dataclasses.replace(hopper.config, randomization=RandomizationConfig.off()))
+        nominal = jax.vmap(off.reset)(keys).params
+        for name in RANDOMIZED:
+            np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(nominal, name)), rtol=1e-6)
+        assert float(jnp.max(a.noise_scale)) == 0.0 and int(jnp.max(a.latency)) == 0
+
+
+def test_the_automatic_reset_restarts_at_the_episodes_level(hopper):
+    """An episode that times out restarts at the level in its info (0: the modelled robot), not at
+    the config's full ranges."""
+    s = hopper.reset(jax.random.PRNGKey(1), 0.0)
+    s = s.replace(step_count=jnp.int32(hopper.config.episode_steps - 1))
+    nxt = jax.jit(hopper.step)(s, jnp.zeros(3))
+    assert float(nxt.done) == 1.0 and float(nxt.info[CURRICULUM_INFO_KEY]) == 0.0
+    off = HopperEnv(dataclasses.replace(hopper.config, randomization=RandomizationConfig.off()))
+    nominal = off.reset(jax.random.PRNGKey(2)).params
+    for name in RANDOMIZED:
+        np.testing.assert_allclose(np.asarray(getattr(nxt.params, name)), np.asarray(getattr(nominal, name)), rtol=1e-6)
+
+
+@pytest.mark.parametrize("survival", [0.0, 1.0])
+def test_the_level_rises_where_the_run_survived(survival):
+    """The logged level follows the gate recomputed from the logged survival rates; with a gate
+    of 1.0 (every ended episode a timeout, never the case here) it stays at the start."""
+    cur = CurriculumConfig(start=0.2, survival=survival, step=0.15)
+    config = dataclasses.replace(small_config(num_envs=16, num_steps=8, iterations_per_chunk=6), curriculum=cur)
+    trainer = make_trainer(config, LevelToyEnv(max_error=0.2))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), VARIANTS["proposed"])
+    np.testing.assert_allclose(np.asarray(state.env_state.info[CURRICULUM_INFO_KEY]), 0.2)
+    assert float(jnp.max(jnp.abs(state.env_state.command))) <= 0.2 * LevelToyEnv().command_range + 1e-6
+    state, m = jax.jit(trainer.train_chunk)(state)
+    level, expected = np.asarray(m["curriculum_level"]), [0.2]
+    for n_done, surv in zip(np.asarray(m["episodes_finished"]), np.asarray(m["survival_rate"])):
+        up = n_done > 0 and surv >= survival
+        expected.append(min(expected[-1] + 0.15, 1.0) if up else expected[-1])
+    np.testing.assert_allclose(level, expected[:-1], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.env_state.info[CURRICULUM_INFO_KEY]), expected[-1], rtol=1e-6)
+    if survival == 0.0:
+        assert expected[-1] > 0.2
+    else:
+        assert expected[-1] == 0.2
+
+
+def test_a_curriculum_needs_an_env_with_a_level():
+    config = dataclasses.replace(small_config(), curriculum=CurriculumConfig(start=0.0, step=0.1))
+    with pytest.raises(ValueError, match="curriculum"):
+        make_trainer(config, ToyHopEnv())
+    with pytest.raises(ValueError, match="curriculum.survival"):
+        dataclasses.replace(config, curriculum=CurriculumConfig(survival=1.5, step=0.1)).validate()
