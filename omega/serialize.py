@@ -42,8 +42,10 @@ def _tuple_item_class(hint: Any) -> Any:
 def config_from_dict(cls: Type[T], data: dict, where: str = "") -> T:
     """``cls`` (a frozen dataclass) rebuilt from :func:`config_to_dict`'s output.
 
-    Fields missing from ``data`` take the class default (a file written before a field existed);
-    a key that ``cls`` does not have is a ValueError naming it (a file from another version).
+    Fields missing from ``data`` (a file written before a field existed) take the field's
+    ``metadata["absent"]`` where it has one (the value that reproduces the behaviour from before
+    the field, e.g. a randomization item that did not exist: off), else the class default; a key
+    that ``cls`` does not have is a ValueError naming it (a file from another version).
     """
     if not isinstance(data, dict):
         raise ValueError(f"{where or cls.__name__}: expected a dict of settings, got {type(data).__name__}")
@@ -65,6 +67,9 @@ def config_from_dict(cls: Type[T], data: dict, where: str = "") -> T:
             kwargs[name] = tuple(config_from_dict(item, x, f"{path}[{i}]") for i, x in enumerate(value))
         else:
             kwargs[name] = _as_tuple(value)
+    for name, f in fields.items():
+        if name not in data and "absent" in f.metadata:
+            kwargs[name] = f.metadata["absent"]
     return cls(**kwargs)
 
 

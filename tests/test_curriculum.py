@@ -17,7 +17,17 @@ from omega.agents.variants import VARIANTS
 from omega.physics.config import EnvConfig, RandomizationConfig
 from omega.physics.env import HopperEnv
 
-RANDOMIZED = ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "kp", "kd")
+RANDOMIZED = (
+    "body_mass",
+    "body_ipos",
+    "body_inertia",
+    "dof_armature",
+    "dof_damping",
+    "geom_friction",
+    "geom_solref",
+    "kp",
+    "kd",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,3 +125,17 @@ def test_a_curriculum_needs_an_env_with_a_level():
         make_trainer(config, ToyHopEnv())
     with pytest.raises(ValueError, match="curriculum.survival"):
         dataclasses.replace(config, curriculum=CurriculumConfig(survival=1.5, step=0.1)).validate()
+
+
+def test_a_file_from_before_the_contact_softness_item_reads_as_trained():
+    """A recorded randomization without ``contact_timeconst_s`` (written before the item existed)
+    reads back with MuJoCo's default contact (0.02 s, the item off), not the new training range;
+    the other missing fields take their defaults."""
+    from omega.serialize import config_from_dict, config_to_dict
+
+    old = config_to_dict(RandomizationConfig())
+    del old["contact_timeconst_s"], old["friction"]
+    back = config_from_dict(RandomizationConfig, old)
+    assert back.contact_timeconst_s == (0.02, 0.02)
+    assert back.friction == RandomizationConfig().friction
+    assert config_from_dict(RandomizationConfig, config_to_dict(RandomizationConfig())) == RandomizationConfig()

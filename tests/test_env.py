@@ -187,12 +187,14 @@ def test_randomization_changes_between_episodes(env, fns):
 
 
 def test_sampled_friction_is_the_contact_friction():
-    """The contact's friction coefficient is the sampled one, also below the MJCF's 1.0: checked
-    with C MuJoCo's own contact (its rule for two geoms of equal priority is the larger of the
-    two coefficients, so a value set on the foot alone was raised to 1.0) and with MJX's."""
+    """The contact's friction coefficient and solref time constant are the sampled ones, friction
+    also below the MJCF's 1.0: checked with C MuJoCo's own contact (its rule for two geoms of equal
+    priority is the larger of the two coefficients, so a value set on the foot alone was raised to
+    1.0) and with MJX's."""
     from mujoco import mjx
 
-    e = HopperEnv(EnvConfig(randomization=dataclasses.replace(RandomizationConfig.off(), friction=(0.3, 0.6))))
+    rz = dataclasses.replace(RandomizationConfig.off(), friction=(0.3, 0.6), contact_timeconst_s=(0.01, 0.05))
+    e = HopperEnv(EnvConfig(randomization=rz))
     reset = jax.jit(e.reset)  # jitted: op-by-op MJX on this CPU took a minute
     forward = jax.jit(lambda params, d: mjx.forward(e.episode_model(params), d))
     for seed in (0, 1):
@@ -201,17 +203,22 @@ def test_sampled_friction_is_the_contact_friction():
         assert 0.3 <= fr <= 0.6
         m = e.mj_model.__copy__()
         m.geom_friction[:] = np.asarray(s.params.geom_friction)
+        m.geom_solref[:] = np.asarray(s.params.geom_solref)
+        tc = float(s.params.geom_solref[e.index.foot_geom, 0])
+        assert 0.01 <= tc <= 0.05
         d = mujoco.MjData(m)
         d.qpos[:] = np.asarray(s.data.qpos)
         d.qpos[e.index.base_qpos[2]] -= e.config.init_height_m + 0.002  # foot 2 mm into the floor
         mujoco.mj_forward(m, d)
         assert d.ncon >= 1
         np.testing.assert_allclose(d.contact.friction[: d.ncon, 0], fr, rtol=1e-6)
+        np.testing.assert_allclose(d.contact.solref[: d.ncon], [[tc, 1.0]] * d.ncon, rtol=1e-6)
         dx = forward(s.params, mjx.put_data(m, d))
-        active = np.asarray(dx._impl.contact.dist if hasattr(dx, "_impl") else dx.contact.dist) < 0
-        mu = np.asarray(dx._impl.contact.friction if hasattr(dx, "_impl") else dx.contact.friction)[:, 0]
+        contact = dx._impl.contact if hasattr(dx, "_impl") else dx.contact
+        active = np.asarray(contact.dist) < 0
         assert active.any()
-        np.testing.assert_allclose(mu[active], fr, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(contact.friction)[active, 0], fr, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(contact.solref)[active, 0], tc, rtol=1e-6)
 
 
 def test_push_changes_base_velocity(env, fns):
@@ -463,6 +470,7 @@ WIDE = dict(
     armature_scale=(0.25, 4.0),
     damping_scale=(0.25, 4.0),
     friction=(0.3, 1.2),
+    contact_timeconst_s=(0.01, 0.05),
     motor_strength=(0.8, 1.2),
     kp_scale=(0.8, 1.2),
     kd_scale=(0.7, 1.3),
@@ -490,6 +498,7 @@ def test_widened_ranges_are_the_defaults_and_draws_stay_inside(env):
         "armature_scale": np.asarray(p.dof_armature)[:, dofs] / m.dof_armature[dofs],
         "damping_scale": np.asarray(p.dof_damping)[:, dofs] / m.dof_damping[dofs],
         "friction": np.asarray(p.friction_value),
+        "contact_timeconst_s": np.asarray(p.geom_solref)[:, env.index.foot_geom, 0],
         "motor_strength": np.asarray(p.motor_strength),
         "kp_scale": np.asarray(p.kp) / env.config.kp,
         "kd_scale": np.asarray(p.kd) / env.config.kd,
@@ -505,6 +514,9 @@ def test_widened_ranges_are_the_defaults_and_draws_stay_inside(env):
     assert np.any(factor["base_inertia_scale"] < 0.3) and np.any(factor["base_inertia_scale"] > 1.8)
     geom = np.asarray(p.geom_friction)[:, [env.index.foot_geom, env.index.floor_geom], 0]
     np.testing.assert_allclose(geom, np.repeat(factor["friction"][:, None], 2, 1))
+    solref = np.asarray(p.geom_solref)[:, [env.index.foot_geom, env.index.floor_geom]]
+    np.testing.assert_allclose(solref[..., 0], np.repeat(factor["contact_timeconst_s"][:, None], 2, 1))
+    np.testing.assert_allclose(solref[..., 1], 1.0)
     base_dofs = np.asarray(env.index.base_qvel)
     assert np.all(np.asarray(p.dof_armature)[:, base_dofs] == 0) and np.all(
         np.asarray(p.dof_damping)[:, base_dofs] == 0
@@ -588,7 +600,7 @@ def _reference_step(env, params, qpos, qvel, target):
     """One control step in C MuJoCo (float64) on the MJCF model with the episode's fields set by
     hand, the template torques of env.leg_torques applied at every PD period."""
     m = env.mj_model.__copy__()
-    for f in ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction"):
+    for f in ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "geom_solref"):
         getattr(m, f)[:] = np.asarray(getattr(params, f))
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel

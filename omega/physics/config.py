@@ -91,7 +91,7 @@ class RandomizationConfig:
 
     The defaults are the training ranges. They cover the family of plausible closed-chain robots
     that the robustness suite varies (base inertia ×0.2…×2, base CoM ±3 cm, masses ±30 %, hip
-    armature and joint damping ×0.25…×4, friction 0.3…1.2, delay 0–10 ms, motor strength and PD
+    armature and joint damping ×0.25…×4, friction 0.3…1.2, contact time constant 0.01…0.05 s, delay 0–10 ms, motor strength and PD
     gains ±20 %, IMU mounting tilt ±3°), since the mass split, inertias and CoM of the robot are
     estimates (omega_robot.md: "CAD exists, numbers not published").
     """
@@ -111,6 +111,11 @@ class RandomizationConfig:
     armature_scale: tuple = (0.25, 4.0)
     damping_scale: tuple = (0.25, 4.0)
     friction: tuple = (0.3, 1.2)  # chosen: foot–ground Coulomb coefficient
+    # [s] chosen: the foot–ground contact's softness, MuJoCo's solref time constant (damping ratio
+    # 1), on the foot and the floor alike. 0.01 is twice the template's 5 ms step (MuJoCo's floor
+    # for a stable contact), 0.05 the robustness suite's softest; MuJoCo's default is 0.02 (a
+    # policy file from before this item: trained at 0.02).
+    contact_timeconst_s: tuple = dataclasses.field(default=(0.01, 0.05), metadata={"absent": (0.02, 0.02)})
     motor_strength: tuple = (0.8, 1.2)  # chosen: ±20 %, per motor, scales the AK60-6 envelope
     kp_scale: tuple = (0.8, 1.2)  # chosen: ±20 %, per motor
     kd_scale: tuple = (0.7, 1.3)  # chosen: ±30 %, per motor
@@ -136,6 +141,7 @@ class RandomizationConfig:
             armature_scale=one,
             damping_scale=one,
             friction=(0.8, 0.8),
+            contact_timeconst_s=(0.02, 0.02),
             motor_strength=one,
             kp_scale=one,
             kd_scale=one,

@@ -74,6 +74,7 @@ class EpisodeParams:
     dof_armature: jnp.ndarray  # (nv,) [kg·m² | kg]
     dof_damping: jnp.ndarray  # (nv,) [N·m·s/rad | N·s/m]
     geom_friction: jnp.ndarray
+    geom_solref: jnp.ndarray  # (ngeom, 2) contact softness: time constant [s], damping ratio
     motor_strength: jnp.ndarray  # (3,)
     kp: jnp.ndarray  # (3,) [N·m/rad]
     kd: jnp.ndarray  # (3,) [N·m·s/rad]
@@ -274,7 +275,7 @@ class HopperEnv:
         mass = mass.at[base].multiply(mass_scale)
         mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], span("link_mass_scale"), (len(self._link_bodies),)))
         ipos = m.body_ipos.at[base].add(_uniform(ks[2], span("com_offset_m"), (3,)))
-        kn = jax.random.split(jax.random.fold_in(key, 1), 4)  # the draws added later, apart from the first 14
+        kn = jax.random.split(jax.random.fold_in(key, 1), 5)  # the draws added later, apart from the first 14
         inertia = m.body_inertia[base] * _uniform(kn[0], span("base_inertia_scale"), (3,))
         inertia = jnp.minimum(inertia, jnp.sum(inertia) - inertia)  # triangle inequality: clips the largest
         inertia = m.body_inertia.at[base].set(inertia)
@@ -287,6 +288,10 @@ class HopperEnv:
         # alone, any value below the floor's 1.0 was silently raised to 1.0.
         contact_geoms = jnp.array([self.index.foot_geom, self.index.floor_geom])
         friction = m.geom_friction.at[contact_geoms, 0].set(fr)
+        # equal values on both geoms: MuJoCo's mix of two geoms' solref is then that value
+        solref = m.geom_solref.at[contact_geoms].set(
+            jnp.stack([_uniform(kn[4], span("contact_timeconst_s")), jnp.float32(1.0)])
+        )
         leg_scale = _uniform(ks[4], span("leg_length_scale"), (2,))
         leg = ParallelLeg(
             r=DEFAULT_LEG.r,
@@ -310,6 +315,7 @@ class HopperEnv:
             dof_armature=armature,
             dof_damping=damping,
             geom_friction=friction,
+            geom_solref=solref,
             motor_strength=_uniform(ks[8], span("motor_strength"), (3,)),
             kp=cfg.kp * _uniform(ks[9], span("kp_scale"), (3,)),
             kd=cfg.kd * _uniform(ks[10], span("kd_scale"), (3,)),
@@ -534,7 +540,7 @@ class HopperEnv:
 
     def episode_model(self, params: EpisodeParams):
         """The mjx model with this episode's randomized masses, CoM, base inertia, armature and
-        damping of the driven DoFs, and friction."""
+        damping of the driven DoFs, friction and contact softness."""
         return self.mjx_model.replace(
             body_mass=params.body_mass,
             body_ipos=params.body_ipos,
@@ -542,6 +548,7 @@ class HopperEnv:
             dof_armature=params.dof_armature,
             dof_damping=params.dof_damping,
             geom_friction=params.geom_friction,
+            geom_solref=params.geom_solref,
         )
 
     def apply_leg_torque_and_step(self, model, data, tau_s):
