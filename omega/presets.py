@@ -266,14 +266,15 @@ def preset_from_dict(data: dict) -> Preset:
 
 # -- the registry ---------------------------------------------------------------------------------
 
-# What the recipe of docs/results.md taught, from the start of one run: the off-schedule contact
-# penalty x4 (chosen -2.0: puts the hop on the commanded period), the critic's input v̄ (the running
-# mean velocity that tracking_mean_lin_vel scores), then, once the hop is on the clock, the tracking
-# weights x3 and finally smaller PPO steps.
-_PAPER_ENV = override(
-    EnvConfig(terrain=MIXED_TERRAIN, critic_vel_mean=True), ("rewards.weights.off_schedule_contact=-2.0",)
-)
+# What the recipe of docs/results.md taught, in its order inside one run: the critic's input v̄ (the
+# running mean velocity that tracking_mean_lin_vel scores) from the start; the off-schedule contact
+# penalty x4 (chosen -2.0: puts the hop on the commanded period) from a quarter of the run, once
+# the runs hop (docs/results.md, the preset from scratch); the tracking weights x3 once the hop is
+# on the clock; finally smaller PPO steps.
+_OFF_SCHEDULE_X4 = ("rewards.weights.off_schedule_contact=-2.0",)
+_PAPER_ENV = EnvConfig(terrain=MIXED_TERRAIN, critic_vel_mean=True)
 _PAPER_STAGES = (
+    Stage(0.25, env=_OFF_SCHEDULE_X4),
     Stage(0.5, env=("rewards.weights.tracking_lin_vel=6.0", "rewards.weights.tracking_mean_lin_vel=6.0")),
     Stage(0.8, train=("ppo.desired_kl=0.005", "ppo.max_lr=0.001", "ppo.entropy_coef=0.003")),
 )
@@ -299,7 +300,7 @@ PAPER = Preset(
 
 # The CPU default: a first run on a 2-core machine in minutes. Each reduction is listed in the summary.
 _CPU_ENV = dataclasses.replace(
-    _PAPER_ENV,
+    override(_PAPER_ENV, _OFF_SCHEDULE_X4),
     terrain=TerrainConfig(),
     planar=True,
     randomization=dataclasses.replace(RandomizationConfig.off(), friction=(0.8, 0.8)),

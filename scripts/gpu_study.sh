@@ -42,8 +42,9 @@ case "$PHASE" in
     log "ablation (${ABL_ARGS:-the whole preset}) for $MIN min${EVAL_ARG:+, train only}"
     python -m experiments.ablation --preset paper ${ABL_ARGS:-} --out runs/ablation_paper \
       --train-minutes "$MIN" $EVAL_ARG 2>&1 | quiet | tee -a runs/ablation_paper.log
-    [ -z "$EVAL_ARG" ] && python -m experiments.plot_training runs/ablation_paper --seeds ${PLOT_SEEDS:-3} 2>&1 | quiet
-    pack results_ablation runs/ablation_paper runs/ablation_paper.log ;;
+    pack results_ablation runs/ablation_paper runs/ablation_paper.log  # first: the curves can be drawn on the CPU
+    [ -z "$EVAL_ARG" ] && python -m experiments.plot_training runs/ablation_paper --seeds ${PLOT_SEEDS:-3} 2>&1 | quiet \
+      && pack results_curves runs/ablation_paper/train/*.png ;;
   jt)
     MIN=$(python -c "print(max(1.0, ($(left) - 40) / 60))")
     log "joint-target policy for $MIN min"

@@ -57,8 +57,12 @@ def test_the_paper_stages_are_one_program():
     ppo = dict(s.ppo)
     assert ppo["entropy_coef"][-1] == 0.003 and ppo["desired_kl"][-1] == 0.005
     reward = dict(s.reward)
+    # stages at chunks 1 (off-schedule penalty), 2 (tracking) and 3 (smaller PPO steps) of 4
+    assert [p.first_chunk for p in plans] == [0, 1, 2, 3]
+    # off_schedule_contact -0.5 -> -2.0: its weighted contribution added 3 more times
+    assert reward["off_schedule_contact"] == (0.0, 3.0, 3.0, 3.0)
     # tracking_lin_vel 2 -> 6: its weighted contribution added twice; tracking_mean_lin_vel 0 -> 6: the unit term x 6
-    assert reward["tracking_lin_vel"] == (0.0, 2.0, 2.0)[: len(plans)]
+    assert reward["tracking_lin_vel"] == (0.0, 0.0, 2.0, 2.0)
     assert reward["unit/tracking_mean_lin_vel"][-1] == 6.0
 
 
