@@ -24,16 +24,18 @@ pytestmark = pytest.mark.slow  # compiles MJX programs or runs whole pipelines
 STEPS = 25  # 0.5 s at 50 Hz
 
 
-def _nominal_config(**kw) -> EnvConfig:
-    rz = dataclasses.replace(RandomizationConfig.off(), friction=(1.0, 1.0), obs_noise_scale=(0.0, 0.0))
+def _nominal_config(delay: int = 0, **kw) -> EnvConfig:
+    rz = dataclasses.replace(
+        RandomizationConfig.off(), friction=(1.0, 1.0), obs_noise_scale=(0.0, 0.0), torque_delay_substeps=(delay, delay)
+    )
     return closed_chain_config(
         EnvConfig(planar=True, randomization=rz, push=PushConfig(random_interval_s=0.0), init_tilt_rad=0.0, **kw)
     )
 
 
-@pytest.fixture(scope="module")
-def rollout():
-    env = ClosedChainEnv(_nominal_config())
+@pytest.fixture(scope="module", params=[0, 2], ids=["no_motor_delay", "motor_delay_2"])
+def rollout(request):
+    env = ClosedChainEnv(_nominal_config(request.param))
     t = np.arange(STEPS)[:, None]
     actions = (0.6 * np.sin(0.7 * t + np.arange(3)[None])).astype(np.float32)
 
@@ -54,22 +56,25 @@ def rollout():
         return s0, jax.lax.scan(body, s0, jnp.asarray(actions))[1]
 
     s0, traj = jax.jit(run)(jax.random.PRNGKey(0))
-    return env, actions, s0, [np.asarray(x) for x in traj]
+    return env, actions, s0, [np.asarray(x) for x in traj], request.param
 
 
-def _reference(env, actions, qpos0):
-    """CPU MuJoCo, float64, the paper's motor PD through the AK60-6 envelope, 10 × 2 ms per step."""
+def _reference(env, actions, qpos0, delay):
+    """CPU MuJoCo, float64, 10 × 2 ms per step: the paper's motor PD, the torque ``delay`` PD
+    periods old (a FIFO of zeros first) through the AK60-6 envelope at the current speed."""
     cfg = env.config
     m, ix = pm.build_parallel_model(cfg.physics_dt, planar=True)
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
     z, q, clear = [], [], []
     lo, hi = np.radians(-60.0), np.radians(80.0)
+    fifo = [np.zeros(3)] * delay
     for a in actions:
         target = np.clip(cfg.nominal_motor_rad + cfg.action_scale_rad * a, lo, hi)
         for _ in range(cfg.n_substeps):
             qm, qd = d.qpos[ix.motor_qpos], d.qvel[ix.motor_qvel]
-            d.ctrl[ix.motor_actuators] = np.asarray(rb.clip_motor_torque(cfg.kp * (target - qm) - cfg.kd * qd, qd))
+            fifo.append(cfg.kp * (target - qm) - cfg.kd * qd)
+            d.ctrl[ix.motor_actuators] = np.asarray(rb.clip_motor_torque(fifo.pop(0), qd))
             mujoco.mj_step(m, d)
         mujoco.mj_kinematics(m, d)
         z.append(d.qpos[ix.base_qpos[1]])
@@ -79,8 +84,8 @@ def _reference(env, actions, qpos0):
 
 
 def test_matches_cpu_mujoco_reference(rollout):
-    env, actions, s0, (z, q, closure, contact, clearance, q_obs) = rollout
-    z_ref, q_ref, clear_ref = _reference(env, actions, np.asarray(s0.data.qpos, np.float64))
+    env, actions, s0, (z, q, closure, contact, clearance, q_obs), delay = rollout
+    z_ref, q_ref, clear_ref = _reference(env, actions, np.asarray(s0.data.qpos, np.float64), delay)
     assert np.abs(z - z_ref).max() < 2e-3
     assert np.abs(q - q_ref).max() < 0.02
     # the foot the env uses (FK^P of the motors) vs the simulated foot body: within the closure gap
@@ -93,7 +98,7 @@ def test_matches_cpu_mujoco_reference(rollout):
 
 
 def test_reset_is_assembled_at_the_nominal_pose(rollout):
-    env, _, s0, _ = rollout
+    env, _, s0, _, _ = rollout
     m, ix = env.mj_model, env.index
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(s0.data.qpos, np.float64)

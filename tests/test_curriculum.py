@@ -56,7 +56,8 @@ def _scaled(rz: RandomizationConfig, level: float) -> RandomizationConfig:
     for f in dataclasses.fields(rz):
         (lo, hi), o = getattr(rz, f.name), getattr(off, f.name)[0]
         out[f.name] = (o + level * (lo - o), o + level * (hi - o))
-    out["latency_substeps"] = tuple(int(np.floor(x + 0.5)) for x in out["latency_substeps"])
+    for name in ("latency_substeps", "torque_delay_substeps"):
+        out[name] = tuple(int(np.floor(x + 0.5)) for x in out[name])
     return RandomizationConfig(**out)
 
 
@@ -73,7 +74,7 @@ def test_a_level_draws_what_the_scaled_ranges_draw(hopper, level):
     keys = jax.random.split(jax.random.PRNGKey(0), 8)
     a = jax.vmap(lambda k: hopper.reset(k, level))(keys).params
     b = jax.vmap(scaled.reset)(keys).params
-    for name in RANDOMIZED + ("latency", "noise_scale", "friction_value", "mass_scale"):
+    for name in RANDOMIZED + ("latency", "torque_delay", "noise_scale", "friction_value", "mass_scale"):
         np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-7)
     if level == 0.0:
         off = HopperEnv(dataclasses.replace(hopper.config, randomization=RandomizationConfig.off()))
@@ -81,6 +82,7 @@ def test_a_level_draws_what_the_scaled_ranges_draw(hopper, level):
         for name in RANDOMIZED:
             np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(nominal, name)), rtol=1e-6)
         assert float(jnp.max(a.noise_scale)) == 0.0 and int(jnp.max(a.latency)) == 0
+        assert int(jnp.max(a.torque_delay)) == 0
 
 
 def test_the_automatic_reset_restarts_at_the_episodes_level(hopper):

@@ -101,7 +101,13 @@ def test_observation_and_history_match_hopper_env():
             init_tilt_rad=0.0,
         )
     )
-    env.physics = lambda data, params, target, prev_target: (data, jnp.float32(0.0), jnp.zeros(3), jnp.bool_(True))
+    env.physics = lambda data, params, target, prev_target, queue: (
+        data,
+        jnp.float32(0.0),
+        jnp.zeros(3),
+        jnp.bool_(True),
+        queue,
+    )
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     # strong types: reset's and step's outputs then share avals (one compile of step)
     state = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), state)

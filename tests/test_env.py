@@ -481,8 +481,8 @@ WIDE = dict(
 def test_widened_ranges_are_the_defaults_and_draws_stay_inside(env):
     """Each per-episode draw of the default (training) randomization lies inside its range, spans
     beyond the old narrow ranges, and keeps the base's principal moments a rigid body's (triangle
-    inequality); the base's free DoFs keep no armature and no damping; the delay of 0–2 PD periods
-    is 0–10 ms at 200 Hz."""
+    inequality); the base's free DoFs keep no armature and no damping; the target latency of 0–2 PD
+    periods is 0–10 ms at 200 Hz."""
     rz = RandomizationConfig()
     for name, r in WIDE.items():
         assert getattr(rz, name) == pytest.approx(r), name
@@ -523,6 +523,7 @@ def test_widened_ranges_are_the_defaults_and_draws_stay_inside(env):
     )
     assert set(np.asarray(p.latency).tolist()) == {0, 1, 2}
     assert rz.latency_substeps[1] * env.config.physics_dt == pytest.approx(0.010)
+    assert np.all(np.asarray(p.torque_delay) == 0)  # the motor delay is off in training (its comment)
 
 
 def test_off_is_the_nominal_model_and_the_imu_tilt_and_encoder_reach_the_observation():
@@ -656,3 +657,58 @@ def test_episode_steps_with_its_inertia_armature_and_damping(env, fns):
         v = np.asarray(fell.info["base_lin_vel_world"])
         np.testing.assert_allclose(v, [0.0, 0.0, -g * t], atol=2e-4)
         np.testing.assert_allclose(np.asarray(fell.info["base_ang_vel"]), 0.0, atol=2e-3)
+
+
+def _reference_delayed(env, params, qpos, qvel, targets, delay):
+    """Control steps in C MuJoCo (float64), one per target, the motors driven through a FIFO of
+    ``delay`` PD periods (zeros first): each PD period the paper's PD torque (omega.kin.torque_map)
+    of the current state is queued, and the one ``delay`` periods old is limited by the envelope
+    at the current motor speed and mapped to the template at the current pose."""
+    from omega.kin import PDGains, serial_to_parallel, torque_map
+
+    m = env.mj_model.__copy__()
+    for f in ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "geom_solref"):
+        getattr(m, f)[:] = np.asarray(getattr(params, f))
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    fifo = [np.zeros(3)] * delay
+    for target in targets:
+        for _ in range(env.config.n_substeps):
+            qs, qds = env.serial_state(jnp.asarray(d.qpos, jnp.float32), jnp.asarray(d.qvel, jnp.float32))
+            _, cmd, _ = torque_map(qs, qds, target, PDGains(params.kp, params.kd), params.leg)
+            fifo.append(np.asarray(cmd, np.float64))
+            pst = serial_to_parallel(qs, qds, params.leg)
+            tau_p = np.asarray(
+                rb.clip_motor_torque(jnp.asarray(fifo.pop(0), jnp.float32), pst.qd, params.motor_strength)
+            )
+            tau_s = np.asarray(pst.serial_jac, np.float64).T @ np.asarray(pst.ik_jac, np.float64).T @ tau_p
+            d.qfrc_applied[:] = 0.0
+            d.qfrc_applied[env.index.leg_qvel] = tau_s
+            mujoco.mj_step(m, d)
+    return d.qvel.copy()
+
+
+def test_the_motors_apply_the_pd_torque_of_torque_delay_periods_earlier(env):
+    """With a motor delay of d PD periods, two control steps in the air (a spinning base, two
+    different actions) match C MuJoCo driven through a FIFO of d periods, and not through the
+    other delays; the reset's queue is zeros, the stand-in delay line's start."""
+    env = HopperEnv(override(env.config, ["randomization.torque_delay_substeps=(0, 2)"]))
+    reset, step_nr = jax.jit(env.reset), jax.jit(env.step_no_reset)
+    s = lifted(env, reset(jax.random.PRNGKey(34))).replace(step_count=jnp.int32(10))  # past the scheduled push
+    assert env.tau_queue_len == 2 and np.all(np.asarray(s.tau_queue) == 0.0)
+    params = s.params.replace(latency=jnp.int32(0))
+    qvel0 = np.asarray(s.data.qvel).copy()
+    qvel0[env.index.base_qvel[3:6]] = [1.5, -2.0, 0.5]  # body-frame angular velocity [rad/s]
+    s = s.replace(data=s.data.replace(qvel=jnp.asarray(qvel0, jnp.float32)))
+    actions = [jnp.array([0.6, -0.5, 0.4]), jnp.array([-0.4, 0.7, -0.6])]
+    qpos0 = np.asarray(s.data.qpos, np.float64)
+    targets = [env.motor_targets(a) for a in actions]
+    refs = {k: _reference_delayed(env, params, qpos0, qvel0, targets, k) for k in (0, 1, 2)}
+    for k in (0, 1, 2):
+        st = s.replace(params=params.replace(torque_delay=jnp.int32(k)))
+        for a in actions:
+            st = step_nr(st, a)
+        err = np.abs(np.asarray(st.data.qvel, np.float64) - refs[k]).max()
+        assert err < 2e-3, (k, err)
+        for other in {0, 1, 2} - {k}:
+            assert np.abs(refs[other] - refs[k]).max() > 10 * max(err, 1e-4), (k, other)

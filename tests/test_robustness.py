@@ -147,8 +147,62 @@ def test_quick_suite_through_the_cli(tmp_path, capsys):
         "nominal_speed_error",
         "clamp_fraction",
     }
+    osc = js["draws_pd_loop_oscillation_rad"]
+    assert {b: len(v) for b, v in osc.items()} == {b: len(v) for b, v in js["draws"].items()}
+    pooled = js["acceptance"]["pooled"]
+    settled = [e for e in eps if e["group"] == "draw" and e["base"] == "3d" and osc["3d"][e["draw"]] <= 0.005]
+    if settled:
+        assert pooled["survival_pd_settled"] == pytest.approx(np.mean([e["survived"] for e in settled]))
     assert (tmp_path / "robustness_survival.png").stat().st_size > 10_000
     assert "| nominal | 3d |" in (tmp_path / "robustness.md").read_text()
+
+
+def test_the_pd_loop_alone_settles_up_to_8_ms_of_delay_and_not_at_10():
+    """The paper's motor PD (Kp 20, Kd 0.5, 500 Hz) on the nominal stand-in, base welded, holding
+    a constant target: the motor angles settle with a delay of 0, 4 or 8 ms and keep oscillating
+    with 10 ms (a delayed PD's instability: the damping term acts a quarter period late), and
+    sooner with a lighter rotor (hip armature ×0.25 at 8 ms)."""
+    osc = {ms: rs.pd_loop_oscillation({"motor_delay_ms": ms}, 20.0, 0.5) for ms in (0.0, 4.0, 8.0, 10.0)}
+    assert all(osc[ms] < rs.PD_LOOP_SETTLED_RAD for ms in (0.0, 4.0, 8.0)), osc
+    assert osc[10.0] > 10 * rs.PD_LOOP_SETTLED_RAD, osc
+    light = rs.pd_loop_oscillation({"motor_delay_ms": 8.0, "hip_armature": 0.25}, 20.0, 0.5)
+    assert light > rs.PD_LOOP_SETTLED_RAD, light
+
+
+def test_acceptance_reports_the_survival_on_the_draws_whose_pd_loop_settles():
+    """Draws 1 and 3 of four marked unsettled: the survival on the others and the ceiling, by hand."""
+    rows = [
+        dict(rs_row, draw=d, survived=ok, survival_time_s=20.0 if ok else 1.0)
+        for d, ok in ((0, True), (1, False), (2, False), (3, False), (0, True), (2, True))
+        for rs_row in [_draw_row()]
+    ]
+    acc = rs.acceptance(rows, unsettled_draws=[1, 3])["pooled"]
+    assert acc["survival"] == pytest.approx(3 / 6)
+    assert acc["survival_pd_settled"] == pytest.approx(3 / 4)
+    assert acc["survival_ceiling"] == pytest.approx(4 / 6)
+
+
+def _draw_row() -> dict:
+    """A 3D random-draw episode row with neutral measures."""
+    return dict(
+        policy=0,
+        group="draw",
+        parameter="",
+        value=None,
+        base="3d",
+        vx=0.2,
+        period=0.4,
+        stop_reason=None,
+        peak_torque_nm=5.0,
+        clamp_fraction=0.0,
+        max_closure_error_m=0.0,
+        max_motor_speed_rad_s=1.0,
+        cpu_time_s=1.0,
+        speed_error=0.05,
+        period_speed_error=0.04,
+        hop_period_s=0.4,
+        touchdowns=50,
+    )
 
 
 def test_cli_refuses_bad_settings(capsys):

@@ -76,8 +76,9 @@ from omega.physics.env import _quat_to_rpy
 
 GRAVITY_M_S2 = 9.81
 
-# Latency buffer length: the env samples latency_substeps in an inclusive integer range; the
-# torque command is delayed by up to this many PD periods (chosen ≥ the env's default maximum 2).
+# Latency buffer length: the env samples latency_substeps and torque_delay_substeps in inclusive
+# integer ranges; SLIP's torque command (no target to be late) is delayed by their sum, up to this
+# many PD periods (chosen: the sum of the env's default maxima, 2 + 2).
 MAX_LATENCY_SUBSTEPS = 4
 
 
@@ -365,14 +366,14 @@ def _measure(env, data, params, key, cfg: SlipConfig):
 
 
 def slip_substep(env, cfg: SlipConfig, model, data, params, ctrl: SlipState):
-    """One PD period: measure, control, delay by the episode's latency, motor envelope, torque map,
+    """One PD period: measure, control, delay by the episode's latency and motor delay, motor envelope, torque map,
     ``mjx.step``. ``model`` is the episode's randomized mjx model. Returns
     ``(data, ctrl, tau_p_applied, leg_valid)``."""
     key, k_meas = jax.random.split(ctrl.rng)
     pst, q, qd, rpy, ang = _measure(env, data, params, k_meas, cfg)
     tau_cmd, ctrl = slip_control(cfg, ctrl, q, qd, rpy, ang, params.command, env.config.physics_dt)
     buf = jnp.concatenate([tau_cmd[None], ctrl.tau_buf[:-1]], axis=0)
-    lat = jnp.clip(params.latency, 0, MAX_LATENCY_SUBSTEPS)
+    lat = jnp.clip(params.latency + params.torque_delay, 0, MAX_LATENCY_SUBSTEPS)
     tau_p = rb.clip_motor_torque(buf[lat], pst.qd, params.motor_strength)  # same envelope as the env's PD path
     data = env.apply_leg_torque_and_step(model, data, parallel_to_serial_torque(tau_p, pst))
     return data, ctrl.replace(tau_buf=buf, rng=key), tau_p, pst.valid

@@ -4,7 +4,8 @@ What the simulation backend puts between the deployment loop and the closed-chai
 
 * **Control delay**: a torque command reaches the motor ``delay_ticks`` PD periods after it was
   sent (a FIFO of zeros at start). Covers the Pi → CAN → driver path (estimate: 2 ticks = 4 ms
-  at 500 Hz; the training env randomizes 0–10 ms of target latency).
+  at 500 Hz; the training env randomizes 0–10 ms of target latency and can delay its PD the
+  same way, ``RandomizationConfig.torque_delay_substeps``, off by default).
 * **AK60-6 speed–torque envelope** at the *true* motor speed: ±9 N·m up to 160 rpm, falling
   linearly to 0 at 280 rpm (ref: omega_robot.md), times ``strength``.
 * **Encoder**: AS5047D, 14 bit per turn (ref: on-board hardware list): angles are quantized to

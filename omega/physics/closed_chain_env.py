@@ -125,18 +125,21 @@ class ClosedChainEnv(HopperEnv):
 
     # ------------------------------------------------------------------ physics
 
-    def physics(self, data, params: EpisodeParams, target, prev_target):
-        """The PD substeps of one control step on the motors (no conversion). Returns (data,
-        mean Σ τ_P² [N²m²], last τ^P, chains-closed-at-every-substep flag)."""
+    def physics(self, data, params: EpisodeParams, target, prev_target, tau_queue):
+        """The PD substeps of one control step on the motors (no conversion), with the target
+        latency and the motor delay of :meth:`HopperEnv.physics`. Returns (data, mean Σ τ_P²
+        [N²m²], last applied τ^P, chains-closed-at-every-substep flag, tau_queue)."""
         m = self.episode_model(params)
         act = jnp.asarray(self.index.motor_actuators)
 
-        def substep(d, i):
+        def substep(carry, i):
+            d, queue = carry
             q, qd = self.motor_state(d.qpos, d.qvel)
             a = jnp.where(i < params.latency, prev_target, target)
-            tau = rb.clip_motor_torque(params.kp * (a - q) - params.kd * qd, qd, params.motor_strength)
+            line = jnp.concatenate([(params.kp * (a - q) - params.kd * qd)[None], queue])
+            tau = rb.clip_motor_torque(line[params.torque_delay], qd, params.motor_strength)
             d = mjx.step(m, d.replace(ctrl=d.ctrl.at[act].set(tau)))
-            return d, (tau, self.closure_error(d) < MAX_CLOSURE_ERROR_M)
+            return (d, line[:-1]), (tau, self.closure_error(d) < MAX_CLOSURE_ERROR_M)
 
-        data, (taus, closed) = jax.lax.scan(substep, data, jnp.arange(self.config.n_substeps))
-        return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(closed)
+        (data, tau_queue), (taus, closed) = jax.lax.scan(substep, (data, tau_queue), jnp.arange(self.config.n_substeps))
+        return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(closed), tau_queue

@@ -91,9 +91,9 @@ class RandomizationConfig:
 
     The defaults are the training ranges. They cover the family of plausible closed-chain robots
     that the robustness suite varies (base inertia ×0.2…×2, base CoM ±3 cm, masses ±30 %, hip
-    armature and joint damping ×0.25…×4, friction 0.3…1.2, contact time constant 0.01…0.05 s, delay 0–10 ms, motor strength and PD
-    gains ±20 %, IMU mounting tilt ±3°), since the mass split, inertias and CoM of the robot are
-    estimates (omega_robot.md: "CAD exists, numbers not published").
+    armature and joint damping ×0.25…×4, friction 0.3…1.2, contact time constant 0.01…0.05 s, motor
+    delay 0–10 ms, motor strength and PD gains ±20 %, IMU mounting tilt ±3°), since the mass split,
+    inertias and CoM of the robot are estimates (omega_robot.md: "CAD exists, numbers not published").
     """
 
     base_mass_scale: tuple = (0.7, 1.3)  # chosen: ±30 %
@@ -122,6 +122,11 @@ class RandomizationConfig:
     # Integer range, inclusive: the action applied this many PD periods late (chosen: 0–2, at the
     # default pd_hz = 200 that is 0–10 ms; at the closed chain's 500 Hz, 0–4 ms).
     latency_substeps: tuple = (0, 2)
+    # Integer range, inclusive: the motor applies the torque the PD computed this many PD periods
+    # earlier (the PD's own loop delayed, as the stand-in's MotorModelConfig.delay_ticks). Chosen
+    # off: the template's PD loop goes unstable at one period of delay (5 ms at pd_hz = 200, 6 ms
+    # at 500), where the closed chain's 500 Hz loop holds to 8 ms (docs/results.md, robustness).
+    torque_delay_substeps: tuple = (0, 0)
     # [rad] chosen ±3°: the IMU's mounting tilt about the body's x and y axes, one fixed rotation
     # per episode; it rotates the measured attitude and the measured angular velocity.
     imu_tilt_rad: tuple = (-math.radians(3.0), math.radians(3.0))
@@ -146,6 +151,7 @@ class RandomizationConfig:
             kp_scale=one,
             kd_scale=one,
             latency_substeps=(0, 0),
+            torque_delay_substeps=(0, 0),
             imu_tilt_rad=zero,
             obs_noise_scale=zero,
             leg_length_scale=one,
@@ -280,9 +286,10 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     h = cfg.history_len
     if isinstance(h, bool) or not isinstance(h, numbers.Integral) or h < 1:
         raise ValueError(f"history_len must be an integer >= 1, got {h!r}")
-    lat = cfg.randomization.latency_substeps
-    if len(lat) != 2 or any(isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < 0 for x in lat):
-        raise ValueError(f"randomization.latency_substeps must be a pair of integers >= 0 (PD periods), got {lat!r}")
+    for name in ("latency_substeps", "torque_delay_substeps"):
+        lat = getattr(cfg.randomization, name)
+        if len(lat) != 2 or any(isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < 0 for x in lat):
+            raise ValueError(f"randomization.{name} must be a pair of integers >= 0 (PD periods), got {lat!r}")
     if not isinstance(cfg.planar, bool):
         raise ValueError(f"planar must be True or False, got {cfg.planar!r}")
     ratio = cfg.pd_hz / cfg.policy_hz

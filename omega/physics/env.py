@@ -78,7 +78,8 @@ class EpisodeParams:
     motor_strength: jnp.ndarray  # (3,)
     kp: jnp.ndarray  # (3,) [N·m/rad]
     kd: jnp.ndarray  # (3,) [N·m·s/rad]
-    latency: jnp.ndarray  # () int, PD periods
+    latency: jnp.ndarray  # () int, PD periods the policy's target arrives late
+    torque_delay: jnp.ndarray  # () int, PD periods between the PD's torque and the motor's
     noise_scale: jnp.ndarray  # ()
     imu_tilt: jnp.ndarray  # (2,) [rad] IMU mounting tilt: roll about body x, then pitch about y (see imu_mount_quat)
     leg: ParallelLeg
@@ -103,6 +104,9 @@ class EnvState:
     params: EpisodeParams
     step_count: jnp.ndarray
     prev_target: jnp.ndarray  # (3,) motor targets of the previous step [rad]
+    # (K, 3) the motor torques τ^P [N·m] the PD commanded in the last K PD periods, newest first
+    # (K = the largest torque delay, at least 1); zeros at reset, as the stand-in's delay line
+    tau_queue: jnp.ndarray
     history: jnp.ndarray  # (H, 17) observations, newest last
     rng: jnp.ndarray
 
@@ -208,6 +212,7 @@ class HopperEnv:
         self._unit_terms = tuple(n for n, w in self._w.items() if w == 0.0)
         self._link_bodies = self._link_body_ids()
         self._driven_dofs = self._driven_dof_ids()
+        self.tau_queue_len = max(1, int(cfg.randomization.torque_delay_substeps[1]))
 
     def _build_model(self):
         """The MuJoCo model of the body and its index (here: the serial template)."""
@@ -301,6 +306,7 @@ class HopperEnv:
             q_max=DEFAULT_LEG.q_max,
         )
         lat_lo, lat_hi = (jnp.floor(x + 0.5).astype(jnp.int32) for x in span("latency_substeps"))
+        td_lo, td_hi = (jnp.floor(x + 0.5).astype(jnp.int32) for x in span("torque_delay_substeps"))
         vy_range = (0.0, 0.0) if cfg.planar else cfg.cmd_vy_range
         command = jnp.stack([_uniform(ks[5], cfg.cmd_vx_range), _uniform(ks[6], vy_range)])
         if self.hfield is None:
@@ -320,6 +326,7 @@ class HopperEnv:
             kp=cfg.kp * _uniform(ks[9], span("kp_scale"), (3,)),
             kd=cfg.kd * _uniform(ks[10], span("kd_scale"), (3,)),
             latency=jax.random.randint(ks[11], (), lat_lo, lat_hi + 1),
+            torque_delay=jax.random.randint(jax.random.fold_in(key, 2), (), td_lo, td_hi + 1),
             noise_scale=_uniform(ks[12], span("obs_noise_scale")),
             imu_tilt=_uniform(kn[3], span("imu_tilt_rad"), (2,)),
             leg=leg,
@@ -397,6 +404,7 @@ class HopperEnv:
             params=params,
             step_count=jnp.int32(0),
             prev_target=prev_target,
+            tau_queue=jnp.zeros((self.tau_queue_len, 3)),
             history=history,
             rng=k_next,
         )
@@ -466,7 +474,15 @@ class HopperEnv:
                 q_par,
                 tau_p,
                 push_vel,
-                jnp.stack([params.mass_scale, params.friction_value, params.latency.astype(jnp.float32)]),
+                # the delays in one entry, target latency + motor delay [PD periods] (a policy file
+                # from before the motor delay: its latency alone, as trained)
+                jnp.stack(
+                    [
+                        params.mass_scale,
+                        params.friction_value,
+                        (params.latency + params.torque_delay).astype(jnp.float32),
+                    ]
+                ),
                 params.motor_strength,
                 params.kp / cfg.kp,
             ]
@@ -518,25 +534,35 @@ class HopperEnv:
         a = self._nominal_motor + self.config.action_scale_rad * action
         return jnp.clip(a, self._q_min, self._q_max)
 
-    def leg_torques(self, qs, qds, target, params: EpisodeParams):
-        """The control path of one PD period. ``parallel_pd``: q^P, q̇^P from the template state,
-        the PD in parallel space, the AK60-6 envelope on τ^P, then τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P.
-        ``serial_pd``: τ^S = K_S (q^S_des − q^S) − D_S q̇^S (gains scaled by the episode's kp/kd
-        randomization), mapped to the equivalent motor torques τ^P = M⁻ᵀτ^S (M = ∂q^P/∂q^S),
-        clipped to the envelope and mapped back.
-
-        Returns ``(tau_s, tau_p, parallel_state)``."""
+    def pd_command(self, qs, qds, target, params: EpisodeParams):
+        """The low level's motor torques τ^P [N·m] for one PD period, as commanded (before the
+        motor delay and the envelope), and the :class:`ParallelState`. ``parallel_pd``: q^P, q̇^P
+        from the template state and the PD in parallel space (Eq. (a)–(c)). ``serial_pd``:
+        τ^S = K_S (q^S_des − q^S) − D_S q̇^S (gains scaled by the episode's kp/kd randomization) as
+        the equivalent motor torques τ^P = M⁻ᵀτ^S (M = ∂q^P/∂q^S)."""
         if self.serial_pd:
             pst = serial_to_parallel(qs, qds, params.leg)
             kp = self.kp_serial * params.kp / self.config.kp
             kd = self.kd_serial * params.kd / self.config.kd
             tau_s = kp * (target - qs) - kd * qds
             m = pst.ik_jac @ pst.serial_jac  # ∂q^P/∂q^S; τ^S = Mᵀ τ^P
-            tau_p = rb.clip_motor_torque(jnp.linalg.solve(m.T, tau_s), pst.qd, params.motor_strength)
-            return m.T @ tau_p, tau_p, pst
+            return jnp.linalg.solve(m.T, tau_s), pst
         _, tau_p, pst = torque_map(qs, qds, target, PDGains(params.kp, params.kd), params.leg)
+        return tau_p, pst
+
+    def motor_output(self, tau_p, pst, params: EpisodeParams):
+        """What the motors apply: ``tau_p`` [N·m] limited by the AK60-6 envelope at the current
+        motor speed (times the episode's strength), and its template efforts
+        τ^S = (J^S)ᵀ(J^P)⁻ᵀτ^P (Eq. (d)) at the current pose. Returns ``(tau_s, tau_p)``."""
         tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
-        return parallel_to_serial_torque(tau_p, pst), tau_p, pst
+        return parallel_to_serial_torque(tau_p, pst), tau_p
+
+    def leg_torques(self, qs, qds, target, params: EpisodeParams):
+        """The control path of one PD period without motor delay: :meth:`pd_command`, then
+        :meth:`motor_output`. Returns ``(tau_s, tau_p, parallel_state)``."""
+        cmd, pst = self.pd_command(qs, qds, target, params)
+        tau_s, tau_p = self.motor_output(cmd, pst, params)
+        return tau_s, tau_p, pst
 
     def episode_model(self, params: EpisodeParams):
         """The mjx model with this episode's randomized masses, CoM, base inertia, armature and
@@ -568,20 +594,25 @@ class HopperEnv:
             | (~finite)
         )
 
-    def physics(self, data, params: EpisodeParams, target, prev_target):
-        """Run the PD substeps of one control step. Returns (data, mean |τ^P|² terms, last τ^P,
-        all-substeps leg-valid flag)."""
+    def physics(self, data, params: EpisodeParams, target, prev_target, tau_queue):
+        """Run the PD substeps of one control step: in substep i < ``params.latency`` the PD
+        tracks ``prev_target``, then ``target``; the motors apply the torque commanded
+        ``params.torque_delay`` substeps earlier (``tau_queue``: see :class:`EnvState`). Returns
+        (data, mean Σ τ_P² [N²m²], last applied τ^P, all-substeps leg-valid flag, tau_queue)."""
         cfg = self.config
         m = self.episode_model(params)
 
-        def substep(d, i):
+        def substep(carry, i):
+            d, queue = carry
             qs, qds = self.serial_state(d.qpos, d.qvel)
             a = jnp.where(i < params.latency, prev_target, target)
-            tau_s, tau_p, pst = self.leg_torques(qs, qds, a, params)
-            return self.apply_leg_torque_and_step(m, d, tau_s), (tau_p, pst.valid)
+            cmd, pst = self.pd_command(qs, qds, a, params)
+            line = jnp.concatenate([cmd[None], queue])  # line[j]: commanded j PD periods ago
+            tau_s, tau_p = self.motor_output(line[params.torque_delay], pst, params)
+            return (self.apply_leg_torque_and_step(m, d, tau_s), line[:-1]), (tau_p, pst.valid)
 
-        data, (taus, valid) = jax.lax.scan(substep, data, jnp.arange(cfg.n_substeps))
-        return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(valid)
+        (data, tau_queue), (taus, valid) = jax.lax.scan(substep, (data, tau_queue), jnp.arange(cfg.n_substeps))
+        return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(valid), tau_queue
 
     def _push(self, data, state: EnvState, key):
         cfg, pc = self.config, self.config.push
@@ -639,7 +670,9 @@ class HopperEnv:
         k_push, k_obs, k_next = jax.random.split(state.rng, 3)
         target = self.motor_targets(action)
         data, pushed = self._push(state.data, state, k_push)
-        data, tau_sq, tau_last, leg_valid = self.physics(data, state.params, target, state.prev_target)
+        data, tau_sq, tau_last, leg_valid, tau_queue = self.physics(
+            data, state.params, target, state.prev_target, state.tau_queue
+        )
         step_count = state.step_count + 1
         obs_t, priv, est_target, ex = self._observe(data, state.params, step_count, target, tau_last, pushed, k_obs)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)) & jnp.all(jnp.isfinite(obs_t))
@@ -710,6 +743,7 @@ class HopperEnv:
             info=info,
             step_count=step_count,
             prev_target=target,
+            tau_queue=tau_queue,
             history=history,
             rng=k_next,
         )
@@ -717,7 +751,7 @@ class HopperEnv:
     def auto_reset(self, nxt: EnvState, fresh: EnvState) -> EnvState:
         """``nxt`` (a :meth:`step_no_reset` result) with the episode restarted from ``fresh`` (a
         :meth:`reset` result) where it ended: the MJX data, observations, episode parameters, step
-        count, previous target, history and the per-step ``info`` entries come from ``fresh``;
+        count, previous target, torque queue, history and the per-step ``info`` entries come from ``fresh``;
         ``reward``, ``done``, ``metrics``, ``info['truncation' | 'failure' | 'nonfinite' |
         'final_obs']`` stay those of the step that ended the episode. Where the episode goes on,
         the result is ``nxt`` (the rng always advances by a fold-in)."""
@@ -728,6 +762,7 @@ class HopperEnv:
             params=fresh.params,
             step_count=fresh.step_count,
             prev_target=fresh.prev_target,
+            tau_queue=fresh.tau_queue,
             history=fresh.history,
         )
         sel = {k: jax.tree.map(lambda a, b: jnp.where(done, a, b), v, getattr(nxt, k)) for k, v in keep.items()}

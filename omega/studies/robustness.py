@@ -38,6 +38,10 @@ falling below :data:`CONTACT_CLEARANCE_M`), peak torque (largest |τ| the loop s
 fraction of PD ticks on the torque clamp (any motor's PD torque limited by the loop's clamp:
 ±9 N·m and the AK60-6 envelope at the measured speed).
 
+Each random draw's motor PD loop is also checked alone (:func:`pd_loop_oscillation`: base welded,
+a constant target): where it does not settle, no policy (which only sets the PD's target) keeps
+that robot up, and the acceptance reports the survival on the other draws beside the bar.
+
 ``run_robustness(...)`` writes ``robustness.csv``, ``robustness.md``, ``robustness.json`` and
 ``robustness_survival.png`` and returns the JSON's content.
 """
@@ -172,6 +176,43 @@ def motor_config(values: Dict[str, float], seed: int, pd_dt: float):
         imu_mount_rpy_rad=(math.radians(values["imu_tilt_x"]), math.radians(values["imu_tilt_y"]), 0.0),
         seed=seed,
     )
+
+
+# The PD loop check (chosen): a constant target off the nominal pose [rad], the check's length [s]
+# and the largest standard deviation of a motor angle over its second half that counts as settled.
+PD_CHECK_TARGET_RAD = (0.5, 0.1, 0.3)
+PD_CHECK_SECONDS = 1.0
+PD_LOOP_SETTLED_RAD = 0.005
+
+
+def pd_loop_oscillation(values: Dict[str, float], kp: float, kd: float, seconds: float = PD_CHECK_SECONDS) -> float:
+    """The motor PD loop of the robot ``values`` describes, alone: the stand-in with its base
+    welded (``fixed_base``), ideal sensors, the draw's motor delay and strength, the loop's PD
+    (``kp`` [N·m/rad], ``kd`` [N·m·s/rad], both × ``pd_gain``) at 500 Hz holding
+    :data:`PD_CHECK_TARGET_RAD`. Returns the largest standard deviation [rad] of a motor angle over
+    the second half of ``seconds`` (inf if the backend stopped); above :data:`PD_LOOP_SETTLED_RAD`
+    the loop does not settle."""
+    from omega.deploy.loop import StandInBackend
+    from omega.deploy.motor_model import MotorModelConfig
+
+    values = check_values(values)
+    pd_dt = 0.002
+    ideal = MotorModelConfig.ideal()
+    motor = dataclasses.replace(
+        ideal, delay_ticks=motor_config(values, 0, pd_dt).delay_ticks, strength=values["motor_strength"]
+    )
+    backend = StandInBackend(planar=True, fixed_base=True, motor=motor, pd_dt=pd_dt, physics=physical_params(values))
+    target = np.asarray(PD_CHECK_TARGET_RAD)
+    g = values["pd_gain"]
+    q = []
+    for _ in range(int(round(seconds / pd_dt))):
+        s = backend.read_sensors()
+        backend.send_torques(g * (kp * (target - s.motor_pos) - kd * s.motor_vel))
+        backend.step()
+        if backend.stop_reason is not None:
+            return math.inf
+        q.append(np.asarray(s.motor_pos, np.float64))
+    return float(np.max(np.std(np.asarray(q)[len(q) // 2 :], axis=0)))
 
 
 def check_values(values: Dict[str, float]) -> Dict[str, float]:
@@ -641,18 +682,24 @@ def summarize(rows: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
     return out
 
 
-def acceptance(rows: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+def acceptance(rows: Sequence[Dict[str, Any]], unsettled_draws: Sequence[int] = ()) -> Dict[str, Any]:
     """The issue's acceptance measures and whether each is met: random draws in 3D (survival,
     speed error, hop period within 10 % of T, clamp fraction) and the nominal stand-in in 3D
-    (speed error); per policy and pooled."""
+    (speed error); per policy and pooled. ``unsettled_draws``: the 3D draws whose PD loop does not
+    settle (:func:`pd_loop_oscillation`); ``survival_pd_settled`` is the survival on the others,
+    ``survival_ceiling`` the share of draws a policy can reach at all."""
+    unsettled = {int(i) for i in unsettled_draws}
 
     def block(rs_draw, rs_nom):
         d, nom = aggregate(rs_draw), aggregate(rs_nom)
+        settled = [r for r in rs_draw if r["draw"] not in unsettled]
         allr = list(rs_draw) + list(rs_nom)
         clamp = aggregate(allr)["clamp_fraction"] if allr else math.nan
         m = dict(
             draw_episodes=d["episodes"],
             survival=d["survival"],
+            survival_pd_settled=aggregate(settled)["survival"] if settled else math.nan,
+            survival_ceiling=len(settled) / len(rs_draw) if rs_draw else math.nan,
             speed_error=d["speed_error"],
             hop_period_ratio=d["hop_period_ratio"],
             hop_within_10pct=d["hop_within_10pct"],
@@ -854,8 +901,12 @@ def run_robustness(
             r["period"],
         )
     )
+    draws = {b: random_draws(n, grid.draw_seed + (0 if b == "3d" else 1)) for b, n in grid.draws.items()}
+    kp, kd = pols[0]["settings"].kp, pols[0]["settings"].kd
+    pd_loop = {b: [pd_loop_oscillation(v, kp, kd) for v in vs] for b, vs in draws.items()}
+    unsettled = [i for i, x in enumerate(pd_loop.get("3d", [])) if not x <= PD_LOOP_SETTLED_RAD]
     summary = summarize(rows)
-    acc = acceptance(rows)
+    acc = acceptance(rows, unsettled)
     wall = time.perf_counter() - t_start
     result = dict(
         policy_file=str(policy),
@@ -871,7 +922,8 @@ def run_robustness(
         ],
         grid=grid.describe(),
         parameters={k: dataclasses.asdict(p) for k, p in PARAMETERS.items()},
-        draws={b: random_draws(n, grid.draw_seed + (0 if b == "3d" else 1)) for b, n in grid.draws.items()},
+        draws=draws,
+        draws_pd_loop_oscillation_rad=pd_loop,
         summary=summary,
         acceptance=acc,
         episodes=rows,
@@ -895,7 +947,9 @@ def run_robustness(
     plot_survival(summary, out / "robustness_survival.png", nominal_at_oat)
     p = acc["pooled"]
     say(
-        f"robustness: random draws 3D survival {_fmt(p['survival'], 2)}, speed error {_fmt(p['speed_error'])} m/s, hop "
+        f"robustness: random draws 3D survival {_fmt(p['survival'], 2)} ({_fmt(p['survival_pd_settled'], 2)} on the "
+        f"{len(draws.get('3d', [])) - len(unsettled)} of {len(draws.get('3d', []))} whose PD loop settles), "
+        f"speed error {_fmt(p['speed_error'])} m/s, hop "
         f"within 10 % of T {_fmt(p['hop_within_10pct'], 2)}, nominal 3D speed error {_fmt(p['nominal_speed_error'])} m/s, "
         f"clamp fraction {_fmt(p['clamp_fraction'])}; {wall:.0f} s; written to {out}"
     )
