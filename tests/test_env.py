@@ -40,6 +40,14 @@ def fns(env):
     return jax.jit(env.reset), jax.jit(env.step_no_reset), jax.jit(env.step)
 
 
+def leg_torques(env, qs, qds, target, params):
+    """The env's control path of one PD period without motor delay: the PD's command, then the
+    motor envelope and the map to the template. Returns ``(tau_s, tau_p, parallel_state)``."""
+    cmd, pst = env.pd_command(qs, qds, target, params)
+    tau_s, tau_p = env.motor_output(cmd, pst, params)
+    return tau_s, tau_p, pst
+
+
 def lifted(env, state, height=5.0):
     """The same state with the base moved high into the air (free fall: no ground loads)."""
     qpos = state.data.qpos.at[env.index.base_qpos[2]].add(height)
@@ -97,7 +105,7 @@ def test_foot_force_of_template_torque_equals_parallel(env, fns):
         qs = jnp.asarray([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.32, 0.5)])
         qds = jnp.asarray(rng.normal(size=3))
         a = jnp.asarray(rng.uniform(-0.5, 1.2, size=3))
-        tau_s, tau_p, pst = env.leg_torques(qs, qds, a, s.params)
+        tau_s, tau_p, pst = leg_torques(env, qs, qds, a, s.params)
         # the motor envelope holds
         assert np.all(
             np.abs(np.asarray(tau_p)) <= np.asarray(rb.motor_torque_limit(pst.qd, s.params.motor_strength)) + 1e-5
@@ -312,7 +320,7 @@ def test_serial_pd_low_level():
         np.asarray(e.serial_nominal) + np.array([0.3, -0.3, 0.04]),
         atol=1e-6,
     )
-    torques = jax.jit(e.leg_torques)
+    torques = jax.jit(lambda *args: leg_torques(e, *args))
     rng = np.random.default_rng(1)
     checked = 0
     for _ in range(20):
@@ -599,13 +607,13 @@ def test_imu_tilt_rotates_the_measured_attitude_and_rate(env):
 
 def _reference_step(env, params, qpos, qvel, target):
     """One control step in C MuJoCo (float64) on the MJCF model with the episode's fields set by
-    hand, the template torques of env.leg_torques applied at every PD period."""
+    hand, the template torques of :func:`leg_torques` applied at every PD period."""
     m = env.mj_model.__copy__()
     for f in ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "geom_solref"):
         getattr(m, f)[:] = np.asarray(getattr(params, f))
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel
-    torques = jax.jit(env.leg_torques)
+    torques = jax.jit(lambda *args: leg_torques(env, *args))
     for _ in range(env.config.n_substeps):
         qs, qds = env.serial_state(jnp.asarray(d.qpos, jnp.float32), jnp.asarray(d.qvel, jnp.float32))
         tau_s, _, _ = torques(qs, qds, target, params)

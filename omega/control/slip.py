@@ -78,7 +78,7 @@ GRAVITY_M_S2 = 9.81
 
 # Latency buffer length: the env samples latency_substeps and torque_delay_substeps in inclusive
 # integer ranges; SLIP's torque command (no target to be late) is delayed by their sum, up to this
-# many PD periods (chosen: the sum of the env's default maxima, 2 + 2).
+# many PD periods (chosen: above the env's default maxima, 2 + 0).
 MAX_LATENCY_SUBSTEPS = 4
 
 

@@ -39,7 +39,7 @@ from omega.kin.serial import serial_ik
 from omega.physics import parallel_model as pm
 from omega.physics import robot as rb
 from omega.physics.config import EnvConfig
-from omega.physics.env import EpisodeParams, HopperEnv
+from omega.physics.env import EpisodeParams, HopperEnv, delay_line
 
 MAX_PHYSICS_DT_S = pm.RECOMMENDED_TIMESTEP_S  # measured: the chains open by 15–28 mm at 5 ms
 MAX_CLOSURE_ERROR_M = 0.01  # chosen: 2–5× the worst gap measured under random PD targets at 2 ms
@@ -136,10 +136,12 @@ class ClosedChainEnv(HopperEnv):
             d, queue = carry
             q, qd = self.motor_state(d.qpos, d.qvel)
             a = jnp.where(i < params.latency, prev_target, target)
-            line = jnp.concatenate([(params.kp * (a - q) - params.kd * qd)[None], queue])
-            tau = rb.clip_motor_torque(line[params.torque_delay], qd, params.motor_strength)
+            cmd = params.kp * (a - q) - params.kd * qd
+            if self.motor_delay:
+                cmd, queue = delay_line(queue, cmd, params.torque_delay)
+            tau = rb.clip_motor_torque(cmd, qd, params.motor_strength)
             d = mjx.step(m, d.replace(ctrl=d.ctrl.at[act].set(tau)))
-            return (d, line[:-1]), (tau, self.closure_error(d) < MAX_CLOSURE_ERROR_M)
+            return (d, queue), (tau, self.closure_error(d) < MAX_CLOSURE_ERROR_M)
 
         (data, tau_queue), (taus, closed) = jax.lax.scan(substep, (data, tau_queue), jnp.arange(self.config.n_substeps))
         return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(closed), tau_queue

@@ -105,7 +105,8 @@ class EnvState:
     step_count: jnp.ndarray
     prev_target: jnp.ndarray  # (3,) motor targets of the previous step [rad]
     # (K, 3) the motor torques τ^P [N·m] the PD commanded in the last K PD periods, newest first
-    # (K = the largest torque delay, at least 1); zeros at reset, as the stand-in's delay line
+    # (K = the largest torque delay, at least 1; see delay_line); zeros at reset, as the stand-in's
+    # delay line starts
     tau_queue: jnp.ndarray
     history: jnp.ndarray  # (H, 17) observations, newest last
     rng: jnp.ndarray
@@ -164,6 +165,14 @@ def imu_mount_quat(tilt):
     return _rpy_to_quat(tilt[0], tilt[1], 0.0 * tilt[0])
 
 
+def delay_line(queue: jnp.ndarray, command: jnp.ndarray, delay: jnp.ndarray):
+    """One PD period of a motor-delay line: ``command`` (3,) enters, the command ``delay`` periods
+    old leaves (``delay`` ≤ K). ``queue`` (K, 3): the last K commands, newest first. Returns
+    ``(command applied, queue)``."""
+    line = jnp.concatenate([command[None], queue])  # line[j]: commanded j periods ago
+    return line[delay], line[:-1]
+
+
 def _uniform(key, rng, shape=()):
     lo, hi = rng
     return jax.random.uniform(key, shape, minval=lo, maxval=hi)
@@ -212,6 +221,9 @@ class HopperEnv:
         self._unit_terms = tuple(n for n, w in self._w.items() if w == 0.0)
         self._link_bodies = self._link_body_ids()
         self._driven_dofs = self._driven_dof_ids()
+        # the motor-delay line, only where the randomization can delay (its queue keeps at least
+        # one row: checkpoints hold no zero-size arrays)
+        self.motor_delay = cfg.randomization.torque_delay_substeps[1] > 0
         self.tau_queue_len = max(1, int(cfg.randomization.torque_delay_substeps[1]))
 
     def _build_model(self):
@@ -557,13 +569,6 @@ class HopperEnv:
         tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
         return parallel_to_serial_torque(tau_p, pst), tau_p
 
-    def leg_torques(self, qs, qds, target, params: EpisodeParams):
-        """The control path of one PD period without motor delay: :meth:`pd_command`, then
-        :meth:`motor_output`. Returns ``(tau_s, tau_p, parallel_state)``."""
-        cmd, pst = self.pd_command(qs, qds, target, params)
-        tau_s, tau_p = self.motor_output(cmd, pst, params)
-        return tau_s, tau_p, pst
-
     def episode_model(self, params: EpisodeParams):
         """The mjx model with this episode's randomized masses, CoM, base inertia, armature and
         damping of the driven DoFs, friction and contact softness."""
@@ -607,9 +612,10 @@ class HopperEnv:
             qs, qds = self.serial_state(d.qpos, d.qvel)
             a = jnp.where(i < params.latency, prev_target, target)
             cmd, pst = self.pd_command(qs, qds, a, params)
-            line = jnp.concatenate([cmd[None], queue])  # line[j]: commanded j PD periods ago
-            tau_s, tau_p = self.motor_output(line[params.torque_delay], pst, params)
-            return (self.apply_leg_torque_and_step(m, d, tau_s), line[:-1]), (tau_p, pst.valid)
+            if self.motor_delay:
+                cmd, queue = delay_line(queue, cmd, params.torque_delay)
+            tau_s, tau_p = self.motor_output(cmd, pst, params)
+            return (self.apply_leg_torque_and_step(m, d, tau_s), queue), (tau_p, pst.valid)
 
         (data, tau_queue), (taus, valid) = jax.lax.scan(substep, (data, tau_queue), jnp.arange(cfg.n_substeps))
         return data, jnp.mean(jnp.sum(taus**2, -1)), taus[-1], jnp.all(valid), tau_queue

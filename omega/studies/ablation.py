@@ -778,18 +778,15 @@ def _run_locked(
         f"{t_train / 60:.1f} min; compile included)."
         + (f" Continued from {init_from}: the env steps and wall time are this folder's only." if init_from else "")
     )
-    note = (
-        ""
-        if integrator is None
-        else (
+    paragraphs = []
+    if integrator is not None:
+        paragraphs.append(
             f"Evaluated through the outer command integrator (not in the paper; omega.control.command_integrator): "
             f"k_i = {integrator.gain_per_s} 1/s, integrating {integrator_reference}; errors against the user's command."
         )
-    )
     if result.get("criteria_first_met"):
-        note = (
-            (note + "\n\n" if note else "")
-            + "First iteration at which every seed met each criterion (evaluation during "
+        paragraphs.append(
+            "First iteration at which every seed met each criterion (evaluation during "
             "training, nominal robot, ID cells): "
             + "; ".join(
                 f"{v}: " + ", ".join(f"{c} at {it if it is not None else 'never'}" for c, it in cm.items())
@@ -798,9 +795,8 @@ def _run_locked(
             + "."
         )
     if result.get("curriculum"):
-        note = (
-            (note + "\n\n" if note else "")
-            + "Randomization curriculum (level 1: the full training ranges), per run, the level at the end "
+        paragraphs.append(
+            "Randomization curriculum (level 1: the full training ranges), per run, the level at the end "
             "and the first iteration at level 1: "
             + "; ".join(
                 f"{r} {c['final']:.2f} ({'never' if c['full_at'] is None else 'it ' + str(c['full_at'])})"
@@ -808,6 +804,7 @@ def _run_locked(
             )
             + "."
         )
+    note = "\n\n".join(paragraphs)
     lines = summary_lines(preset, tables, preset.variants, head, note)
     shown = len(lines)
     if "acceptance" in result:
