@@ -76,7 +76,8 @@ def bench_kin(batches):
 
 
 def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bool = False):
-    """Raw ``mjx.step`` (× the substeps of one control step) and the env step at each batch size,
+    """Raw ``mjx.step`` (× the substeps of one control step: one shared model, and each env's own
+    randomized model as the env steps it, ``HopperEnv.episode_model``) and the env step at each batch size,
     for HopperEnv (the serial template) or, with ``closed_chain``, ClosedChainEnv (row 3 of the
     transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps); with ``no_reset`` also the
     env step without its auto-reset (``step_no_reset``: what the per-step reset costs)."""
@@ -104,6 +105,12 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
 
             return jax.lax.scan(body, data, None, length=steps * nsub)[0]
 
+        def raw_episode(data, params):  # each env steps its own randomized model, as the env step does
+            def body(d, _):
+                return jax.vmap(lambda p, dd: mjx.step(env.episode_model(p), dd))(params, d), None
+
+            return jax.lax.scan(body, data, None, length=steps * nsub)[0]
+
         def stepping(step_fn):  # ``steps`` control steps of step_fn, vmapped over the batch
             def run(s):
                 return jax.lax.scan(lambda c, _: (jax.vmap(step_fn)(c, actions), None), s, None, length=steps)[0]
@@ -115,6 +122,7 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
         c_env, t_env = _timeit(env_j, state, repeats=3)
         raw_sps = n * steps / t_raw  # control steps (nsub substeps each) per second
         env_sps = n * steps / t_env
+        c_ep, t_ep = _timeit(jax.jit(raw_episode), state.data, state.params, repeats=3)
         rows.append(
             {
                 "layer": tag + "mjx.step (x%d substeps)" % nsub,
@@ -122,6 +130,15 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
                 "compile_s": c_raw,
                 "steps_per_s": raw_sps,
                 "ratio": 1.0,
+            }
+        )
+        rows.append(
+            {
+                "layer": tag + "mjx.step (x%d), per-env model" % nsub,
+                "batch": n,
+                "compile_s": c_ep,
+                "steps_per_s": n * steps / t_ep,
+                "ratio": (n * steps / t_ep) / raw_sps,
             }
         )
         rows.append(
@@ -340,7 +357,9 @@ def main(argv=None):
         add(bench_kin([int(b) for b in a.kin_batch.split(",")]))
     if "env" in only:
         add(bench_env(batches, no_reset=True))
-    raw = {r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step")}
+    raw = {
+        r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step") and "per-env" not in r["layer"]
+    }
 
     def ratio(new_rows):  # each row against raw stepping at the same total batch, where measured
         for r in new_rows:
