@@ -188,15 +188,15 @@ PD_LOOP_SETTLED_RAD = 0.005
 def pd_loop_oscillation(values: Dict[str, float], kp: float, kd: float, seconds: float = PD_CHECK_SECONDS) -> float:
     """The motor PD loop of the robot ``values`` describes, alone: the stand-in with its base
     welded (``fixed_base``), ideal sensors, the draw's motor delay and strength, the loop's PD
-    (``kp`` [N·m/rad], ``kd`` [N·m·s/rad], both × ``pd_gain``) at 500 Hz holding
+    (``kp`` [N·m/rad], ``kd`` [N·m·s/rad], both × ``pd_gain``) at ``LoopConfig.pd_hz``, holding
     :data:`PD_CHECK_TARGET_RAD`. Returns the largest standard deviation [rad] of a motor angle over
     the second half of ``seconds`` (inf if the backend stopped); above :data:`PD_LOOP_SETTLED_RAD`
     the loop does not settle."""
-    from omega.deploy.loop import StandInBackend
+    from omega.deploy.loop import LoopConfig, StandInBackend
     from omega.deploy.motor_model import MotorModelConfig
 
     values = check_values(values)
-    pd_dt = 0.002
+    pd_dt = 1.0 / LoopConfig().pd_hz  # the deploy loop's PD period, as in run_episode
     ideal = MotorModelConfig.ideal()
     motor = dataclasses.replace(
         ideal, delay_ticks=motor_config(values, 0, pd_dt).delay_ticks, strength=values["motor_strength"]
