@@ -66,9 +66,7 @@ def item_configs(
     a field whose range is the same in both is left out (turning it on would change nothing).
     With ``leave_one_out`` also ``"all but <field>"``: full with that field at nominal."""
     out = {"none": nominal, "all": full}
-    names = [
-        f.name for f in dataclasses.fields(RandomizationConfig) if getattr(full, f.name) != getattr(nominal, f.name)
-    ]
+    names = [n for n, r in full.ranges().items() if r != getattr(nominal, n)]
     for name in names:
         out[name] = dataclasses.replace(nominal, **{name: getattr(full, name)})
     if leave_one_out:

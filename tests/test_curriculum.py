@@ -53,9 +53,12 @@ def _scaled(rz: RandomizationConfig, level: float) -> RandomizationConfig:
     """Every range of ``rz`` scaled toward the modelled robot (off()) by ``level``, by hand."""
     off = RandomizationConfig.off()
     out = {}
-    for f in dataclasses.fields(rz):
-        (lo, hi), o = getattr(rz, f.name), getattr(off, f.name)[0]
-        out[f.name] = (o + level * (lo - o), o + level * (hi - o))
+    for name, (lo, hi) in rz.ranges().items():
+        o = getattr(off, name)[0]
+        if name in rz.log_uniform:  # scaled in log space: the level's range of the factor's logarithm
+            out[name] = tuple(float(np.exp(np.log(o) + level * (np.log(x) - np.log(o)))) for x in (lo, hi))
+        else:
+            out[name] = (o + level * (lo - o), o + level * (hi - o))
     for name in ("latency_substeps", "torque_delay_substeps"):
         out[name] = tuple(int(np.floor(x + 0.5)) for x in out[name])
     return RandomizationConfig(**out)

@@ -13,7 +13,7 @@ import pytest
 
 from omega.kin import fk, jacobian, serial_fk, serial_jacobian
 from omega.physics import robot as rb
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override, validate
 from omega.physics.env import OBS_SIZE, PRIVILEGED_SIZE, HopperEnv
 from omega.physics.template_model import build_template_model
 from omega.physics.terrain import TerrainConfig, build_heightfield
@@ -532,6 +532,61 @@ def test_widened_ranges_are_the_defaults_and_draws_stay_inside(env):
     assert set(np.asarray(p.latency).tolist()) == {0, 1, 2}
     assert rz.latency_substeps[1] * env.config.physics_dt == pytest.approx(0.010)
     assert np.all(np.asarray(p.torque_delay) == 0)  # the motor delay is off in training (its comment)
+
+
+def _ks_uniform(x: np.ndarray, lo: float, hi: float) -> float:
+    """Kolmogorov–Smirnov distance of the sample ``x`` from the uniform distribution on [lo, hi]."""
+    x = np.sort(np.ravel(x))
+    cdf = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    n = len(x)
+    return float(max(np.max(np.arange(1, n + 1) / n - cdf), np.max(cdf - np.arange(n) / n)))
+
+
+def test_decade_ranges_are_drawn_log_uniformly_the_others_uniformly(env):
+    """The factors of ``log_uniform`` (armature, damping, contact time constant) have a logarithm
+    uniform on the range's (a ×0.25 hip as likely as a ×4 one: half the draws below ×1), the
+    others are uniform (link masses); with ``log_uniform=()`` (a policy file from before) the
+    armature is uniform again (a fifth below ×1). Kolmogorov–Smirnov distances on 2,048 draws
+    (the 1 % critical value is 0.036)."""
+    n = 2048
+    keys = jax.random.split(jax.random.PRNGKey(31), n)
+    dofs, links = np.asarray(env.index.leg_qvel), env._link_bodies
+    m = env.mj_model
+
+    def factors(e):
+        p = jax.jit(jax.vmap(e._sample_params))(keys)
+        return (
+            np.asarray(p.dof_armature)[:, dofs] / m.dof_armature[dofs],
+            np.asarray(p.dof_damping)[:, dofs] / m.dof_damping[dofs],
+            np.asarray(p.geom_solref)[:, env.index.foot_geom, 0],
+            np.asarray(p.body_mass)[:, links] / m.body_mass[links],
+        )
+
+    armature, damping, timeconst, link = factors(env)
+    for x, (lo, hi) in ((armature, (0.25, 4.0)), (damping, (0.25, 4.0)), (timeconst, (0.01, 0.05))):
+        assert _ks_uniform(np.log(x), np.log(lo), np.log(hi)) < 0.036
+        assert _ks_uniform(x, lo, hi) > 0.15  # not uniform in the factor itself
+    assert np.mean(armature < 1.0) == pytest.approx(0.5, abs=0.03)
+    assert _ks_uniform(link, 0.7, 1.3) < 0.036
+    old = HopperEnv(dataclasses.replace(env.config, randomization=RandomizationConfig(log_uniform=())))
+    armature_old = factors(old)[0]
+    assert _ks_uniform(armature_old, 0.25, 4.0) < 0.036
+    assert np.mean(armature_old < 1.0) == pytest.approx(0.2, abs=0.03)
+
+
+def test_a_log_uniform_range_must_be_a_positive_real_range():
+    for names in (("friction_typo",), ("com_offset_m",), ("latency_substeps",), ("armature_scale", "armature_scale")):
+        with pytest.raises(ValueError, match="log_uniform"):
+            validate(EnvConfig(randomization=RandomizationConfig(log_uniform=names)))
+
+
+def test_a_file_from_before_log_uniform_draws_reads_as_trained():
+    """A recorded randomization without ``log_uniform`` reads back with every range uniform."""
+    from omega.serialize import config_from_dict, config_to_dict
+
+    data = config_to_dict(EnvConfig())
+    del data["randomization"]["log_uniform"]
+    assert config_from_dict(EnvConfig, data, "env").randomization.log_uniform == ()
 
 
 def test_off_is_the_nominal_model_and_the_imu_tilt_and_encoder_reach_the_observation():

@@ -154,7 +154,6 @@ def test_dr_sensitivity_checks_its_options_before_loading():
 def test_dr_sensitivity_items_and_offsets():
     """Each single-item config differs from the nominal one in exactly that field, set to the
     training range; the offsets are the alive-step means after the settling steps (by hand)."""
-    import dataclasses
 
     import numpy as np
 
@@ -164,7 +163,7 @@ def test_dr_sensitivity_items_and_offsets():
     full, nominal = RandomizationConfig(), RandomizationConfig.off()
     got = item_configs(full, nominal)
     assert got["none"] == nominal and got["all"] == full
-    fields = [f.name for f in dataclasses.fields(RandomizationConfig)]
+    fields = list(RandomizationConfig().ranges())
     assert set(got) - {"none", "all"} == {f for f in fields if getattr(full, f) != getattr(nominal, f)}
     for name, cfg in got.items():
         if name in ("none", "all"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from typing import Dict
 
 from omega.physics.terrain import TerrainConfig
 
@@ -134,6 +135,17 @@ class RandomizationConfig:
     # no encoder quantization).
     obs_noise_scale: tuple = (0.5, 1.5)
     leg_length_scale: tuple = (0.99, 1.01)  # chosen: D and d (manufacturing tolerance)
+    # Chosen: the ranges drawn log-uniformly (each factor's logarithm uniform), the factors whose
+    # range spans about a decade: a ×0.2 robot is as likely as a ×2 one, as in the robustness
+    # suite's draws. The others are drawn uniformly. A policy file from before this item: none.
+    log_uniform: tuple = dataclasses.field(
+        default=("base_inertia_scale", "armature_scale", "damping_scale", "contact_timeconst_s"),
+        metadata={"absent": ()},
+    )
+
+    def ranges(self) -> Dict[str, tuple]:
+        """Every (min, max) range by field name (all fields but ``log_uniform``)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "log_uniform"}
 
     @staticmethod
     def off() -> "RandomizationConfig":
@@ -299,9 +311,7 @@ def validate(cfg: EnvConfig) -> EnvConfig:
         "cmd_vx_range": cfg.cmd_vx_range,
         "cmd_vy_range": cfg.cmd_vy_range,
         "period_range": cfg.period_range,
-        **{
-            f"randomization.{f.name}": getattr(cfg.randomization, f.name) for f in dataclasses.fields(cfg.randomization)
-        },
+        **{f"randomization.{n}": r for n, r in cfg.randomization.ranges().items()},
     }
     for name, r in ranges.items():
         if len(r) != 2:
@@ -316,6 +326,14 @@ def validate(cfg: EnvConfig) -> EnvConfig:
     ):
         raise ValueError(
             "randomization.base_inertia_scale must be positive and armature_scale, damping_scale non-negative"
+        )
+    rz = cfg.randomization
+    integer = ("latency_substeps", "torque_delay_substeps")
+    bad = [n for n in rz.log_uniform if n not in rz.ranges() or n in integer or min(rz.ranges()[n]) <= 0]
+    if bad or len(set(rz.log_uniform)) != len(rz.log_uniform):
+        raise ValueError(
+            f"randomization.log_uniform: {list(rz.log_uniform)} must name distinct ranges of positive "
+            f"values (bad: {bad}); real-valued ranges: {sorted(set(rz.ranges()) - set(integer))}"
         )
     if cfg.noise.motor_pos_quantum_rad < 0:
         raise ValueError(f"noise.motor_pos_quantum_rad must be ≥ 0, got {cfg.noise.motor_pos_quantum_rad}")

@@ -284,32 +284,38 @@ class HopperEnv:
             (lo, hi), o = getattr(rz, name), getattr(off, name)[0]
             return o + level * (lo - o), o + level * (hi - o)
 
+        def draw(key, name: str, shape=()):
+            """A factor of range ``name`` at ``level``: uniform, or for ``rz.log_uniform`` its
+            logarithm uniform on the range scaled toward the modelled value in log space."""
+            if name not in rz.log_uniform:
+                return _uniform(key, span(name), shape)
+            (lo, hi), o = (math.log(x) for x in getattr(rz, name)), math.log(getattr(off, name)[0])
+            return jnp.exp(_uniform(key, (o + level * (lo - o), o + level * (hi - o)), shape))
+
         ks = jax.random.split(key, 14)
         m = self.mjx_model
         mass = m.body_mass
         base = self.index.base_body
-        mass_scale = _uniform(ks[0], span("base_mass_scale"))
+        mass_scale = draw(ks[0], "base_mass_scale")
         mass = mass.at[base].multiply(mass_scale)
-        mass = mass.at[self._link_bodies].multiply(_uniform(ks[1], span("link_mass_scale"), (len(self._link_bodies),)))
-        ipos = m.body_ipos.at[base].add(_uniform(ks[2], span("com_offset_m"), (3,)))
+        mass = mass.at[self._link_bodies].multiply(draw(ks[1], "link_mass_scale", (len(self._link_bodies),)))
+        ipos = m.body_ipos.at[base].add(draw(ks[2], "com_offset_m", (3,)))
         kn = jax.random.split(jax.random.fold_in(key, 1), 5)  # the draws added later, apart from the first 14
-        inertia = m.body_inertia[base] * _uniform(kn[0], span("base_inertia_scale"), (3,))
+        inertia = m.body_inertia[base] * draw(kn[0], "base_inertia_scale", (3,))
         inertia = jnp.minimum(inertia, jnp.sum(inertia) - inertia)  # triangle inequality: clips the largest
         inertia = m.body_inertia.at[base].set(inertia)
         dofs, n_dofs = self._driven_dofs, len(self._driven_dofs)
-        armature = m.dof_armature.at[dofs].multiply(_uniform(kn[1], span("armature_scale"), (n_dofs,)))
-        damping = m.dof_damping.at[dofs].multiply(_uniform(kn[2], span("damping_scale"), (n_dofs,)))
-        fr = _uniform(ks[3], span("friction"))
+        armature = m.dof_armature.at[dofs].multiply(draw(kn[1], "armature_scale", (n_dofs,)))
+        damping = m.dof_damping.at[dofs].multiply(draw(kn[2], "damping_scale", (n_dofs,)))
+        fr = draw(ks[3], "friction")
         # MuJoCo (and MJX) use the larger of the two geoms' coefficients for a contact of equal
         # priority, so the sampled value goes on the foot and on the floor alike: set on the foot
         # alone, any value below the floor's 1.0 was silently raised to 1.0.
         contact_geoms = jnp.array([self.index.foot_geom, self.index.floor_geom])
         friction = m.geom_friction.at[contact_geoms, 0].set(fr)
         # equal values on both geoms: MuJoCo's mix of two geoms' solref is then that value
-        solref = m.geom_solref.at[contact_geoms].set(
-            jnp.stack([_uniform(kn[4], span("contact_timeconst_s")), jnp.float32(1.0)])
-        )
-        leg_scale = _uniform(ks[4], span("leg_length_scale"), (2,))
+        solref = m.geom_solref.at[contact_geoms].set(jnp.stack([draw(kn[4], "contact_timeconst_s"), jnp.float32(1.0)]))
+        leg_scale = draw(ks[4], "leg_length_scale", (2,))
         leg = ParallelLeg(
             r=DEFAULT_LEG.r,
             D=DEFAULT_LEG.D * leg_scale[0],
@@ -334,13 +340,13 @@ class HopperEnv:
             dof_damping=damping,
             geom_friction=friction,
             geom_solref=solref,
-            motor_strength=_uniform(ks[8], span("motor_strength"), (3,)),
-            kp=cfg.kp * _uniform(ks[9], span("kp_scale"), (3,)),
-            kd=cfg.kd * _uniform(ks[10], span("kd_scale"), (3,)),
+            motor_strength=draw(ks[8], "motor_strength", (3,)),
+            kp=cfg.kp * draw(ks[9], "kp_scale", (3,)),
+            kd=cfg.kd * draw(ks[10], "kd_scale", (3,)),
             latency=jax.random.randint(ks[11], (), lat_lo, lat_hi + 1),
             torque_delay=jax.random.randint(jax.random.fold_in(key, 2), (), td_lo, td_hi + 1),
-            noise_scale=_uniform(ks[12], span("obs_noise_scale")),
-            imu_tilt=_uniform(kn[3], span("imu_tilt_rad"), (2,)),
+            noise_scale=draw(ks[12], "obs_noise_scale"),
+            imu_tilt=draw(kn[3], "imu_tilt_rad", (2,)),
             leg=leg,
             command=command,
             period=_uniform(ks[13], cfg.period_range),
