@@ -288,10 +288,49 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     ]
 
 
+def bench_model_fields(batches, steps: int = 20):
+    """Raw ``mjx.step`` (× the substeps of one control step) with one randomized model field at a
+    time per env (``HopperEnv.episode_model``'s fields) and the rest shared: which field makes
+    the per-env model cost what it does."""
+    from mujoco import mjx
+
+    from omega.physics.config import EnvConfig
+    from omega.physics.env import HopperEnv
+
+    env = HopperEnv(EnvConfig())
+    nsub = env.config.n_substeps
+    fields = ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "geom_solref")
+    rows = []
+    for n in batches:
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+        for name in fields:
+            values = getattr(state.params, name)
+
+            def run(data, values, name=name):
+                def body(d, _):
+                    return jax.vmap(lambda v, dd: mjx.step(env.mjx_model.replace(**{name: v}), dd))(values, d), None
+
+                return jax.lax.scan(body, data, None, length=steps * nsub)[0]
+
+            c, t = _timeit(jax.jit(run), state.data, values, repeats=3)
+            rows.append(
+                {
+                    "layer": f"mjx.step (x{nsub}), per-env {name}",
+                    "batch": n,
+                    "compile_s": c,
+                    "steps_per_s": n * steps / t,
+                }
+            )
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
-        "--only", default="kin,env,train", help="comma list of sections: kin, env, closed_chain, rollout, train"
+        "--only",
+        default="kin,env,train",
+        help="comma list of sections: kin, env, model_fields (raw stepping with one per-env model field at a "
+        "time), closed_chain, rollout, train",
     )
     p.add_argument("--kin-batch", default="1,65536", help="kinematics batch sizes")
     p.add_argument("--env-batch", default="256", help="environment batch sizes")
@@ -316,7 +355,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     enable_compilation_cache()
     only = set(a.only.split(","))
-    unknown = only - {"kin", "env", "closed_chain", "rollout", "train"}
+    unknown = only - {"kin", "env", "model_fields", "closed_chain", "rollout", "train"}
     if unknown:
         raise SystemExit(f"--only: unknown section(s) {sorted(unknown)}")
     try:
@@ -366,6 +405,9 @@ def main(argv=None):
             if r["batch"] in raw:
                 r["ratio"] = r["steps_per_s"] / raw[r["batch"]]
         return new_rows
+
+    if "model_fields" in only:
+        add(ratio(bench_model_fields(batches)))
 
     specs = [""] + list(a.train_cfg)
     if "rollout" in only:
