@@ -19,7 +19,8 @@ evaluate through the outer command loop (as in experiments.ablation); with ``--i
 true`` each episode's steady offset is removed, so what each item leaves is the hop-to-hop and
 within-hop variation that no velocity reference can remove. ``--env NAME=VALUE`` changes one
 EnvConfig setting for every item (omega.physics.config.override), e.g. ``noise.rpy_rad=0`` to take
-one sensor's noise out; the randomization ranges are the items' own. Writes ``dr_sensitivity.json``, ``.csv`` and
+one sensor's noise out; the randomization ranges are the items' own. ``--log-uniform NAMES`` draws
+those ranges log-uniformly in every item (``RandomizationConfig.log_uniform``). Writes ``dr_sensitivity.json``, ``.csv`` and
 a bar chart ``dr_sensitivity.png`` into ``--out``.
 """
 
@@ -48,7 +49,7 @@ from experiments.common import (
     writable_out_or_exit,
 )
 from omega.evaluation import make_evaluator  # noqa: E402
-from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override  # noqa: E402
+from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override, validate  # noqa: E402
 from omega.physics.env import HopperEnv  # noqa: E402
 from omega.studies.common import write_json  # noqa: E402
 
@@ -176,6 +177,13 @@ def main(argv=None):
         default="default",
         help="the items' ranges: RandomizationConfig()'s (default) or the policy file's own training randomization",
     )
+    p.add_argument(
+        "--log-uniform",
+        default=None,
+        metavar="NAMES",
+        help="comma list of the ranges every item draws log-uniformly (RandomizationConfig.log_uniform; "
+        "'none': every range uniform; default: as --ranges has them)",
+    )
     p.add_argument("--out", default="runs/dr_sensitivity")
     p.add_argument(
         "--env",
@@ -198,13 +206,25 @@ def main(argv=None):
         )
     except ValueError as e:
         raise SystemExit(f"[dr_sensitivity] --env: {e}")
+    log_uniform = None
+    if a.log_uniform is not None:
+        log_uniform = () if a.log_uniform == "none" else tuple(x.strip() for x in a.log_uniform.split(",") if x.strip())
+        try:
+            validate(dataclasses.replace(base, randomization=RandomizationConfig(log_uniform=log_uniform)))
+        except ValueError as e:
+            raise SystemExit(f"[dr_sensitivity] --log-uniform: {e}")
     if a.episodes < 1 or a.seconds <= a.settle:
         raise SystemExit("[dr_sensitivity] needs --episodes >= 1 and --seconds > --settle")
     enable_compilation_cache()
     info = load_policy_or_exit(a.policy, (a.variant, a.seed), None, "dr_sensitivity")
     commands = [float(c) for c in a.commands.split(",")]
     full = item_ranges(a.ranges, info.get("env_config"), a.policy)
-    configs = item_configs(full, RandomizationConfig.off(), a.leave_one_out)
+    if log_uniform is not None:
+        full = dataclasses.replace(full, log_uniform=log_uniform)
+    configs = {
+        k: dataclasses.replace(c, log_uniform=full.log_uniform)
+        for k, c in item_configs(full, RandomizationConfig.off(), a.leave_one_out).items()
+    }
     if a.items:
         wanted = [x.strip() for x in a.items.split(",") if x.strip()]
         unknown = [x for x in wanted if x not in configs]

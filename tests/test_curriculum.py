@@ -61,12 +61,26 @@ def _scaled(rz: RandomizationConfig, level: float) -> RandomizationConfig:
             out[name] = (o + level * (lo - o), o + level * (hi - o))
     for name in ("latency_substeps", "torque_delay_substeps"):
         out[name] = tuple(int(np.floor(x + 0.5)) for x in out[name])
-    return RandomizationConfig(**out)
+    return RandomizationConfig(**out, log_uniform=rz.log_uniform)
 
 
 @pytest.fixture(scope="module")
 def hopper():
     return HopperEnv(EnvConfig(planar=True))
+
+
+def test_a_level_scales_log_uniform_ranges_in_log_space():
+    """With ranges drawn log-uniformly, level 0.5 draws what an env with those ranges scaled in
+    log space toward the modelled robot draws (the same keys)."""
+    rz = RandomizationConfig(log_uniform=("base_inertia_scale", "armature_scale", "contact_timeconst_s"))
+    env = HopperEnv(EnvConfig(planar=True, randomization=rz))
+    scaled = HopperEnv(EnvConfig(planar=True, randomization=_scaled(rz, 0.5)))
+    assert scaled.config.randomization.armature_scale == pytest.approx((0.5, 2.0))
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    a = jax.vmap(lambda k: env.reset(k, 0.5))(keys).params
+    b = jax.vmap(scaled.reset)(keys).params
+    for name in RANDOMIZED:
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("level", [0.0, 0.5])

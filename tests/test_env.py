@@ -542,14 +542,16 @@ def _ks_uniform(x: np.ndarray, lo: float, hi: float) -> float:
     return float(max(np.max(np.arange(1, n + 1) / n - cdf), np.max(cdf - np.arange(n) / n)))
 
 
-def test_decade_ranges_are_drawn_log_uniformly_the_others_uniformly(env):
-    """The factors of ``log_uniform`` (armature, damping, contact time constant) have a logarithm
-    uniform on the range's (a ×0.25 hip as likely as a ×4 one: half the draws below ×1), the
-    others are uniform (link masses); with ``log_uniform=()`` (a policy file from before) the
-    armature is uniform again (a fifth below ×1). Kolmogorov–Smirnov distances on 2,048 draws
-    (the 1 % critical value is 0.036)."""
-    n = 2048
-    keys = jax.random.split(jax.random.PRNGKey(31), n)
+LOG_DRAWN = ("armature_scale", "damping_scale", "contact_timeconst_s")
+
+
+def test_log_uniform_ranges_have_a_uniform_logarithm_the_others_are_uniform(env):
+    """With ``log_uniform`` naming armature, damping and the contact time constant, their factors
+    have a logarithm uniform on the range's (a ×0.25 hip as likely as a ×4 one: half the draws
+    below ×1) while the link masses stay uniform; by default (none) the armature is uniform (a
+    fifth below ×1). Kolmogorov–Smirnov distances on 2,048 draws (the 1 % critical value is
+    0.036)."""
+    keys = jax.random.split(jax.random.PRNGKey(31), 2048)
     dofs, links = np.asarray(env.index.leg_qvel), env._link_bodies
     m = env.mj_model
 
@@ -562,31 +564,24 @@ def test_decade_ranges_are_drawn_log_uniformly_the_others_uniformly(env):
             np.asarray(p.body_mass)[:, links] / m.body_mass[links],
         )
 
-    armature, damping, timeconst, link = factors(env)
+    logged = HopperEnv(dataclasses.replace(env.config, randomization=RandomizationConfig(log_uniform=LOG_DRAWN)))
+    armature, damping, timeconst, link = factors(logged)
     for x, (lo, hi) in ((armature, (0.25, 4.0)), (damping, (0.25, 4.0)), (timeconst, (0.01, 0.05))):
         assert _ks_uniform(np.log(x), np.log(lo), np.log(hi)) < 0.036
         assert _ks_uniform(x, lo, hi) > 0.15  # not uniform in the factor itself
     assert np.mean(armature < 1.0) == pytest.approx(0.5, abs=0.03)
     assert _ks_uniform(link, 0.7, 1.3) < 0.036
-    old = HopperEnv(dataclasses.replace(env.config, randomization=RandomizationConfig(log_uniform=())))
-    armature_old = factors(old)[0]
-    assert _ks_uniform(armature_old, 0.25, 4.0) < 0.036
-    assert np.mean(armature_old < 1.0) == pytest.approx(0.2, abs=0.03)
+    armature_uniform = factors(env)[0]
+    assert _ks_uniform(armature_uniform, 0.25, 4.0) < 0.036
+    assert np.mean(armature_uniform < 1.0) == pytest.approx(0.2, abs=0.03)
 
 
 def test_a_log_uniform_range_must_be_a_positive_real_range():
     for names in (("friction_typo",), ("com_offset_m",), ("latency_substeps",), ("armature_scale", "armature_scale")):
         with pytest.raises(ValueError, match="log_uniform"):
             validate(EnvConfig(randomization=RandomizationConfig(log_uniform=names)))
-
-
-def test_a_file_from_before_log_uniform_draws_reads_as_trained():
-    """A recorded randomization without ``log_uniform`` reads back with every range uniform."""
-    from omega.serialize import config_from_dict, config_to_dict
-
-    data = config_to_dict(EnvConfig())
-    del data["randomization"]["log_uniform"]
-    assert config_from_dict(EnvConfig, data, "env").randomization.log_uniform == ()
+    cfg = override(EnvConfig(), ['randomization.log_uniform=("base_inertia_scale",)'])  # a list of any length
+    assert cfg.randomization.log_uniform == ("base_inertia_scale",)
 
 
 def test_off_is_the_nominal_model_and_the_imu_tilt_and_encoder_reach_the_observation():

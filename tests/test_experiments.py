@@ -149,6 +149,8 @@ def test_dr_sensitivity_checks_its_options_before_loading():
         dr_sensitivity.main(["--policy", "no/such/file.npz", "--env", "noise.rpy=0"])
     with pytest.raises(SystemExit, match="randomization.* is set per item"):
         dr_sensitivity.main(["--policy", "no/such/file.npz", "--env", "randomization.friction=(1.0,1.0)"])
+    with pytest.raises(SystemExit, match="log-uniform"):
+        dr_sensitivity.main(["--policy", "no/such/file.npz", "--log-uniform", "base_inertia_scale,friction_typo"])
 
 
 def test_dr_sensitivity_items_and_offsets():

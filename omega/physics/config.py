@@ -135,13 +135,10 @@ class RandomizationConfig:
     # no encoder quantization).
     obs_noise_scale: tuple = (0.5, 1.5)
     leg_length_scale: tuple = (0.99, 1.01)  # chosen: D and d (manufacturing tolerance)
-    # Chosen: the ranges drawn log-uniformly (each factor's logarithm uniform), the factors whose
-    # range spans about a decade: a ×0.2 robot is as likely as a ×2 one, as in the robustness
-    # suite's draws. The others are drawn uniformly. A policy file from before this item: none.
-    log_uniform: tuple = dataclasses.field(
-        default=("base_inertia_scale", "armature_scale", "damping_scale", "contact_timeconst_s"),
-        metadata={"absent": ()},
-    )
+    # Names of the ranges drawn log-uniformly (each factor's logarithm uniform on the range, so a
+    # ×0.2 robot is as likely as a ×2 one, as the robustness suite draws its decade-wide factors);
+    # the others are drawn uniformly. Chosen: none, every range uniform.
+    log_uniform: tuple = ()
 
     def ranges(self) -> Dict[str, tuple]:
         """Every (min, max) range by field name (all fields but ``log_uniform``)."""
@@ -431,7 +428,8 @@ def _set_path(obj, parts, value, full):
         or (isinstance(old, str) and not isinstance(value, str))
     ):
         raise ValueError(f"{full} is a {type(old).__name__} ({old!r}); got {value!r}")
-    if isinstance(old, tuple) and len(old) != len(value):
+    names = isinstance(old, tuple) and all(isinstance(x, str) for x in old)  # a list of names: any length
+    if isinstance(old, tuple) and not names and len(old) != len(value):
         raise ValueError(f"{full} needs {len(old)} values like {old!r}; got {value!r}")
     if isinstance(old, float) and isinstance(value, int):
         value = float(value)
