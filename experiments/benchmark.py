@@ -75,13 +75,26 @@ def bench_kin(batches):
     return rows
 
 
+def _raw_stepping(env, model_of, steps: int):
+    """Jitted ``(data, per_env) -> data``: ``steps`` control steps of raw ``mjx.step`` (× the env's
+    substeps), each env stepping ``model_of(its slice of per_env)``."""
+    from mujoco import mjx
+
+    def run(data, per_env):
+        def body(d, _):
+            return jax.vmap(lambda p, dd: mjx.step(model_of(p), dd))(per_env, d), None
+
+        return jax.lax.scan(body, data, None, length=steps * env.config.n_substeps)[0]
+
+    return jax.jit(run)
+
+
 def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bool = False):
     """Raw ``mjx.step`` (× the substeps of one control step: one shared model, and each env's own
     randomized model as the env steps it, ``HopperEnv.episode_model``) and the env step at each batch size,
     for HopperEnv (the serial template) or, with ``closed_chain``, ClosedChainEnv (row 3 of the
     transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps); with ``no_reset`` also the
     env step without its auto-reset (``step_no_reset``: what the per-step reset costs)."""
-    from mujoco import mjx
 
     from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
@@ -99,30 +112,20 @@ def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bo
         state = jax.jit(jax.vmap(env.reset))(keys)
         actions = jnp.zeros((n, 3))
 
-        def raw(data):
-            def body(d, _):
-                return jax.vmap(lambda dd: mjx.step(env.mjx_model, dd))(d), None
-
-            return jax.lax.scan(body, data, None, length=steps * nsub)[0]
-
-        def raw_episode(data, params):  # each env steps its own randomized model, as the env step does
-            def body(d, _):
-                return jax.vmap(lambda p, dd: mjx.step(env.episode_model(p), dd))(params, d), None
-
-            return jax.lax.scan(body, data, None, length=steps * nsub)[0]
-
         def stepping(step_fn):  # ``steps`` control steps of step_fn, vmapped over the batch
             def run(s):
                 return jax.lax.scan(lambda c, _: (jax.vmap(step_fn)(c, actions), None), s, None, length=steps)[0]
 
             return jax.jit(run)
 
-        raw_j, env_j = jax.jit(raw), stepping(env.step)
-        c_raw, t_raw = _timeit(raw_j, state.data, repeats=3)
+        shared = _raw_stepping(env, lambda _: env.mjx_model, steps)
+        env_j = stepping(env.step)
+        c_raw, t_raw = _timeit(shared, state.data, state.params, repeats=3)
         c_env, t_env = _timeit(env_j, state, repeats=3)
         raw_sps = n * steps / t_raw  # control steps (nsub substeps each) per second
         env_sps = n * steps / t_env
-        c_ep, t_ep = _timeit(jax.jit(raw_episode), state.data, state.params, repeats=3)
+        # each env steps its own randomized model, as the env step does
+        c_ep, t_ep = _timeit(_raw_stepping(env, env.episode_model, steps), state.data, state.params, repeats=3)
         rows.append(
             {
                 "layer": tag + "mjx.step (x%d substeps)" % nsub,
@@ -290,32 +293,21 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
 
 def bench_model_fields(batches, steps: int = 20):
     """Raw ``mjx.step`` (× the substeps of one control step) with one randomized model field at a
-    time per env (``HopperEnv.episode_model``'s fields) and the rest shared: which field makes
-    the per-env model cost what it does."""
-    from mujoco import mjx
-
+    time per env (``EPISODE_MODEL_FIELDS``) and the rest shared: which field makes the per-env
+    model cost what it does."""
     from omega.physics.config import EnvConfig
-    from omega.physics.env import HopperEnv
+    from omega.physics.env import EPISODE_MODEL_FIELDS, HopperEnv
 
     env = HopperEnv(EnvConfig())
-    nsub = env.config.n_substeps
-    fields = ("body_mass", "body_ipos", "body_inertia", "dof_armature", "dof_damping", "geom_friction", "geom_solref")
     rows = []
     for n in batches:
         state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
-        for name in fields:
-            values = getattr(state.params, name)
-
-            def run(data, values, name=name):
-                def body(d, _):
-                    return jax.vmap(lambda v, dd: mjx.step(env.mjx_model.replace(**{name: v}), dd))(values, d), None
-
-                return jax.lax.scan(body, data, None, length=steps * nsub)[0]
-
-            c, t = _timeit(jax.jit(run), state.data, values, repeats=3)
+        for name in EPISODE_MODEL_FIELDS:
+            run = _raw_stepping(env, lambda v, name=name: env.mjx_model.replace(**{name: v}), steps)
+            c, t = _timeit(run, state.data, getattr(state.params, name), repeats=3)
             rows.append(
                 {
-                    "layer": f"mjx.step (x{nsub}), per-env {name}",
+                    "layer": f"mjx.step (x{env.config.n_substeps}), per-env {name}",
                     "batch": n,
                     "compile_s": c,
                     "steps_per_s": n * steps / t,

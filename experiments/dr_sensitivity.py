@@ -221,10 +221,10 @@ def main(argv=None):
     full = item_ranges(a.ranges, info.get("env_config"), a.policy)
     if log_uniform is not None:
         full = dataclasses.replace(full, log_uniform=log_uniform)
-    configs = {
-        k: dataclasses.replace(c, log_uniform=full.log_uniform)
-        for k, c in item_configs(full, RandomizationConfig.off(), a.leave_one_out).items()
-    }
+    # every item draws as full does: the nominal robot carries full's log-uniform names too
+    configs = item_configs(
+        full, dataclasses.replace(RandomizationConfig.off(), log_uniform=full.log_uniform), a.leave_one_out
+    )
     if a.items:
         wanted = [x.strip() for x in a.items.split(",") if x.strip()]
         unknown = [x for x in wanted if x not in configs]

@@ -173,6 +173,18 @@ def delay_line(queue: jnp.ndarray, command: jnp.ndarray, delay: jnp.ndarray):
     return line[delay], line[:-1]
 
 
+# The mjx model fields each episode draws (EpisodeParams fields of the same names).
+EPISODE_MODEL_FIELDS = (
+    "body_mass",
+    "body_ipos",
+    "body_inertia",
+    "dof_armature",
+    "dof_damping",
+    "geom_friction",
+    "geom_solref",
+)
+
+
 def _uniform(key, rng, shape=()):
     lo, hi = rng
     return jax.random.uniform(key, shape, minval=lo, maxval=hi)
@@ -280,17 +292,18 @@ class HopperEnv:
         modelled robot (RandomizationConfig.off()): 0 draws the modelled robot, 1 the ranges."""
         cfg, rz, off = self.config, self.config.randomization, RandomizationConfig.off()
 
-        def span(name: str):
+        def span(name: str, log: bool = False):
             (lo, hi), o = getattr(rz, name), getattr(off, name)[0]
+            if log:  # the range of the logarithm
+                lo, hi, o = math.log(lo), math.log(hi), math.log(o)
             return o + level * (lo - o), o + level * (hi - o)
 
         def draw(key, name: str, shape=()):
-            """A factor of range ``name`` at ``level``: uniform, or for ``rz.log_uniform`` its
-            logarithm uniform on the range scaled toward the modelled value in log space."""
-            if name not in rz.log_uniform:
-                return _uniform(key, span(name), shape)
-            (lo, hi), o = (math.log(x) for x in getattr(rz, name)), math.log(getattr(off, name)[0])
-            return jnp.exp(_uniform(key, (o + level * (lo - o), o + level * (hi - o)), shape))
+            """A factor of range ``name`` at ``level``: uniform, or for ``rz.log_uniform`` with its
+            logarithm uniform (the range scaled toward the modelled value in log space)."""
+            if name in rz.log_uniform:
+                return jnp.exp(_uniform(key, span(name, log=True), shape))
+            return _uniform(key, span(name), shape)
 
         ks = jax.random.split(key, 14)
         m = self.mjx_model
@@ -577,16 +590,8 @@ class HopperEnv:
 
     def episode_model(self, params: EpisodeParams):
         """The mjx model with this episode's randomized masses, CoM, base inertia, armature and
-        damping of the driven DoFs, friction and contact softness."""
-        return self.mjx_model.replace(
-            body_mass=params.body_mass,
-            body_ipos=params.body_ipos,
-            body_inertia=params.body_inertia,
-            dof_armature=params.dof_armature,
-            dof_damping=params.dof_damping,
-            geom_friction=params.geom_friction,
-            geom_solref=params.geom_solref,
-        )
+        damping of the driven DoFs, friction and contact softness (:data:`EPISODE_MODEL_FIELDS`)."""
+        return self.mjx_model.replace(**{f: getattr(params, f) for f in EPISODE_MODEL_FIELDS})
 
     def apply_leg_torque_and_step(self, model, data, tau_s):
         """One physics step with the template leg efforts τ^S [N·m, N·m, N] applied."""
