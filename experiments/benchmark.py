@@ -89,25 +89,37 @@ def _raw_stepping(env, model_of, steps: int):
     return jax.jit(run)
 
 
-def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bool = False):
+def _env_config(impl: str, worlds: int):
+    """The benchmark's EnvConfig on physics backend ``impl`` for a program of ``worlds`` envs (Warp:
+    a contact buffer of WARP_CONTACTS_PER_ENV per env)."""
+    from omega.physics.config import WARP_CONTACTS_PER_ENV, EnvConfig
+
+    return EnvConfig(physics_impl=impl, warp_naconmax=WARP_CONTACTS_PER_ENV * worlds if impl == "warp" else 0)
+
+
+def _tag(impl: str) -> str:
+    return "" if impl == "jax" else f"[{impl}] "
+
+
+def bench_env(batches, steps: int = 20, closed_chain: bool = False, no_reset: bool = False, impl: str = "jax"):
     """Raw ``mjx.step`` (× the substeps of one control step: one shared model, and each env's own
     randomized model as the env steps it, ``HopperEnv.episode_model``) and the env step at each batch size,
     for HopperEnv (the serial template) or, with ``closed_chain``, ClosedChainEnv (row 3 of the
     transfer comparison: the 3-RSR closed chain at 2 ms, 10 substeps); with ``no_reset`` also the
-    env step without its auto-reset (``step_no_reset``: what the per-step reset costs)."""
+    env step without its auto-reset (``step_no_reset``: what the per-step reset costs). ``impl``:
+    the physics backend (EnvConfig.physics_impl); rows of another than "jax" carry its name."""
 
-    from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
 
-    if closed_chain:
-        from omega.physics.closed_chain_env import ClosedChainEnv, closed_chain_config
-
-        env, tag = ClosedChainEnv(closed_chain_config(EnvConfig())), "closed chain: "
-    else:
-        env, tag = HopperEnv(EnvConfig()), ""
-    nsub = env.config.n_substeps
     rows = []
     for n in batches:
+        if closed_chain:
+            from omega.physics.closed_chain_env import ClosedChainEnv, closed_chain_config
+
+            env, tag = ClosedChainEnv(closed_chain_config(_env_config(impl, n))), _tag(impl) + "closed chain: "
+        else:
+            env, tag = HopperEnv(_env_config(impl, n)), _tag(impl)
+        nsub = env.config.n_substeps
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         state = jax.jit(jax.vmap(env.reset))(keys)
         actions = jnp.zeros((n, 3))
@@ -187,16 +199,15 @@ def _label(layer: str, spec: str) -> str:
     return f"{layer} [{spec}]" if spec else layer
 
 
-def bench_rollout(num_envs: int, iterations: int, spec: str = ""):
+def bench_rollout(num_envs: int, iterations: int, spec: str = "", impl: str = "jax"):
     """The rollout alone (env steps + encoder/actor/critic inference, no PPO update), scanned
     ``iterations`` times at fixed parameters: training minus this is the update's cost."""
     from omega.agents.rollout import make_rollout
     from omega.agents.train import make_trainer
     from omega.agents.variants import variant_array
-    from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
 
-    env = HopperEnv(EnvConfig())
+    env = HopperEnv(_env_config(impl, num_envs))
     cfg = train_cfg(num_envs, iterations, spec)
     trainer = make_trainer(cfg, env)
     rollout = make_rollout(env, trainer.networks, cfg)
@@ -214,7 +225,7 @@ def bench_rollout(num_envs: int, iterations: int, spec: str = ""):
     sps = num_envs * cfg.num_steps * iterations / best
     return [
         {
-            "layer": _label("rollout only (1 run)", spec),
+            "layer": _tag(impl) + _label("rollout only (1 run)", spec),
             "batch": num_envs,
             "compile_s": first,
             "steps_per_s": sps,
@@ -223,11 +234,12 @@ def bench_rollout(num_envs: int, iterations: int, spec: str = ""):
     ]
 
 
-def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | None = None, spec: str = ""):
+def bench_train(
+    num_envs: int, runs: int, iterations: int, profile_dir: str | None = None, spec: str = "", impl: str = "jax"
+):
     """One timed chunk of ``iterations`` fused training iterations, ``runs`` runs vmapped (1: a
     single run, traced with jax.profiler into ``profile_dir`` if given); ``spec`` as in train_cfg."""
     from omega.agents.train import make_trainer
-    from omega.physics.config import EnvConfig
     from omega.physics.env import HopperEnv
     from omega.studies.common import init_sweep
 
@@ -238,7 +250,7 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
             flush=True,
         )
         return []
-    env = HopperEnv(EnvConfig())
+    env = HopperEnv(_env_config(impl, num_envs * runs))
     cfg = train_cfg(num_envs, iterations, spec)
     trainer = make_trainer(cfg, env)
     names = (["proposed", "estimation_only", "latent_only"] * runs)[:runs]
@@ -282,7 +294,7 @@ def bench_train(num_envs: int, runs: int, iterations: int, profile_dir: str | No
     sps = runs * num_envs * cfg.num_steps * iterations / dt
     return [
         {
-            "layer": _label(f"train iteration ({runs} run{'s' if runs > 1 else ''})", spec),
+            "layer": _tag(impl) + _label(f"train iteration ({runs} run{'s' if runs > 1 else ''})", spec),
             "batch": num_envs * runs,
             "compile_s": compile_s,
             "steps_per_s": sps,
@@ -316,6 +328,51 @@ def bench_model_fields(batches, steps: int = 20):
     return rows
 
 
+def backend_agreement(n: int = 256, warmup: int = 25, horizon: int = 25, impl: str = "warp"):
+    """MJX's JAX backend against ``impl`` on the same states: ``n`` envs of the default EnvConfig
+    are stepped ``warmup`` control steps on JAX with random actions (hopping contact, resets
+    included), then both backends take the same ``horizon`` steps with the same actions from
+    that state. Rows: the largest |Δqpos| and |Δqvel| over the envs after one step and after the
+    horizon, and whether the contact buffer overflowed."""
+    from omega.physics.env import HopperEnv, contact_overflow
+
+    env_j = HopperEnv(_env_config("jax", n))
+    env_o = HopperEnv(_env_config(impl, n))
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    acts = jax.random.uniform(jax.random.PRNGKey(2), (warmup + horizon, n, 3), minval=-1.0, maxval=1.0)
+
+    def run(env, state, actions):
+        def body(s, a):
+            s = jax.vmap(env.step_no_reset)(s, a)
+            return s, (s.data.qpos, s.data.qvel, contact_overflow(s.data))
+
+        return jax.lax.scan(body, state, actions)[1]
+
+    state = jax.jit(jax.vmap(env_j.reset))(keys)
+    state = jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0])(
+        state, acts[:warmup]
+    )
+    d = state.data
+    data_o = jax.vmap(lambda q, v, w: env_o._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
+        d.qpos, d.qvel, d.qacc_warmstart
+    )
+    qj, vj, _ = jax.jit(lambda s, a: run(env_j, s, a))(state, acts[warmup:])
+    qo, vo, ov = jax.jit(lambda s, a: run(env_o, s, a))(state.replace(data=data_o), acts[warmup:])
+    rows = []
+    for k in (0, horizon - 1):
+        rows.append(
+            {
+                "layer": f"[{impl}] vs jax after {k + 1} step(s)",
+                "batch": n,
+                "max_abs_dqpos": float(jnp.max(jnp.abs(qj[k] - qo[k]))),
+                "max_abs_dqvel": float(jnp.max(jnp.abs(vj[k] - vo[k]))),
+                "median_abs_dqvel": float(jnp.median(jnp.max(jnp.abs(vj[k] - vo[k]), -1))),
+                "contact_overflow": bool(jnp.any(ov)),
+            }
+        )
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
@@ -343,13 +400,30 @@ def main(argv=None):
         help="write a jax.profiler trace of one single-run training chunk to this folder (and of each "
         "--train-cfg row's chunk to DIR_cfg1, DIR_cfg2, ...)",
     )
+    p.add_argument(
+        "--physics-impl",
+        default="jax",
+        help="comma list of MJX physics backends for the env, rollout and train rows (jax, warp); with warp the "
+        "section 'agreement' compares the two on the same states",
+    )
     p.add_argument("--out", default="runs/benchmark.json", help="JSON output path")
     a = p.parse_args(argv)
     enable_compilation_cache()
     only = set(a.only.split(","))
-    unknown = only - {"kin", "env", "model_fields", "closed_chain", "rollout", "train"}
+    unknown = only - {"kin", "env", "model_fields", "closed_chain", "rollout", "train", "agreement"}
     if unknown:
         raise SystemExit(f"--only: unknown section(s) {sorted(unknown)}")
+    from omega.physics.config import PHYSICS_IMPLS, EnvConfig, validate
+
+    impls = [x.strip() for x in a.physics_impl.split(",") if x.strip()]
+    bad = [x for x in impls if x not in PHYSICS_IMPLS]
+    if bad or not impls:
+        raise SystemExit(f"--physics-impl: unknown backend(s) {bad}; choose from {list(PHYSICS_IMPLS)}")
+    for impl in impls:
+        try:
+            validate(EnvConfig(physics_impl=impl))
+        except ValueError as e:
+            raise SystemExit(f"--physics-impl {impl}: {e}") from None
     try:
         commit = subprocess.check_output(
             ["git", "rev-parse", "--short", "HEAD"], text=True, stderr=subprocess.DEVNULL
@@ -387,7 +461,14 @@ def main(argv=None):
     if "kin" in only:
         add(bench_kin([int(b) for b in a.kin_batch.split(",")]))
     if "env" in only:
-        add(bench_env(batches, no_reset=True))
+        for impl in impls:
+            add(bench_env(batches, no_reset=True, impl=impl))
+    if "agreement" in only:
+        for impl in impls:
+            if impl != "jax":
+                rows.extend(backend_agreement(impl=impl))
+                print(json.dumps(rows[-2:]), flush=True)
+                out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     raw = {
         r["batch"]: r["steps_per_s"] for r in rows if r["layer"].startswith("mjx.step") and "per-env" not in r["layer"]
     }
@@ -411,10 +492,12 @@ def main(argv=None):
             what = dataclasses.replace(c, ppo=PPOConfig(), estimator=EstimatorConfig())  # what the rollout reads
             if what not in seen:
                 seen.add(what)
-                add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec)))
+                for impl in impls:
+                    add(ratio(bench_rollout(a.train_envs, a.train_iterations, spec, impl=impl)))
     if "train" in only:
-        for runs in sorted({1, a.sweep}):
-            add(ratio(bench_train(a.train_envs, runs, a.train_iterations, a.profile)))
+        for impl in impls:
+            for runs in sorted({1, a.sweep}):
+                add(ratio(bench_train(a.train_envs, runs, a.train_iterations, a.profile, impl=impl)))
         for i, spec in enumerate(a.train_cfg, 1):  # with --profile, each traced too, into DIR_cfg<i>
             add(
                 ratio(

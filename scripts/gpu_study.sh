@@ -9,6 +9,8 @@
 #   jt        the joint-target policy of experiments.transfer until the deadline.
 #   ps        the closed-chain policy of experiments.transfer (ClosedChainEnv) until the deadline.
 #   bench     experiments.benchmark (env, rollout, train and its splits) and brax's PPO.
+#   warp      experiments.benchmark's env, agreement, rollout and train rows on both MJX backends (--physics-impl jax,warp;
+#             WARP_ONLY picks sections); needs warp-lang carried in .whl/warp_a + .whl/warp_b.
 #   flags     experiments.benchmark's env and train rows (raw stepping, env.step; 1 and 15 training runs of 4,096 envs) per XLA flag set of
 #             XLA_SETS (';'-separated; an empty set is XLA's defaults), each in its own process: launch-bound programs
 #             are sensitive to XLA:GPU's command buffers (CUDA graphs) and while-loop handling. Sizes: FLAGS_ENV_BATCH,
@@ -32,6 +34,11 @@ pack() {  # tar (small files only) into $OUT in 15 MiB parts: the transfer takes
 }
 # A machine without MuJoCo, MJX and brax installed: a carried site tarball (.whl/site_tgz/site.tgz) is unpacked once.
 if [ -f .whl/site_tgz/site.tgz ] && [ ! -d .whl/site/mujoco ]; then mkdir -p .whl/site && tar xzf .whl/site_tgz/site.tgz -C .whl/site; fi
+# warp-lang (for MJX's Warp backend) travels as an xz'd tar in two parts, .whl/warp_a and .whl/warp_b, over two calls
+# to a warm machine (ignored paths stay there): unpacked once both are there.
+if [ -d .whl/warp_a ] && [ -d .whl/warp_b ] && [ ! -d .whl/site/warp ]; then
+  mkdir -p .whl/site && cat .whl/warp_a/* .whl/warp_b/* | xz -d | tar x -C .whl/site && echo "warp-lang unpacked"
+fi
 [ -d .whl/site ] && export PYTHONPATH=$PWD/.whl/site:$PWD
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import jax; print('jax', jax.__version__, jax.devices())"
@@ -65,6 +72,12 @@ case "$PHASE" in
     log "brax PPO"
     timeout $(( $(left) - 30 )) python -m experiments.brax_baseline --num-envs 4096 --timesteps 5000000 --out runs/brax_baseline.json 2>&1 | quiet | tee runs/brax.log
     pack results_bench runs/benchmark.json runs/benchmark.log runs/brax_baseline.json runs/brax.log ;;
+  warp)
+    log "benchmark on MJX's JAX and Warp backends (${WARP_ONLY:-env,agreement,rollout,train})"
+    timeout $(( $(left) - 30 )) python -m experiments.benchmark --only ${WARP_ONLY:-env,agreement,rollout,train} \
+      --env-batch ${BENCH_ENV_BATCH:-4096,61440} --train-envs 4096 --sweep 15 --physics-impl jax,warp \
+      --out runs/benchmark_warp.json 2>&1 | quiet | tee runs/benchmark_warp.log
+    pack results_warp runs/benchmark_warp.json runs/benchmark_warp.log ;;
   flags)
     SETS=${XLA_SETS-";--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE;--xla_gpu_enable_command_buffer="}
     BASE_FLAGS=${XLA_FLAGS:-}; i=0

@@ -260,6 +260,14 @@ class EnvConfig:
     # failure detection
     max_tilt_rad: float = math.radians(45.0)  # chosen
     min_base_height_m: float = 0.15  # chosen: the drum would touch the ground below this
+    # Physics backend of mujoco-mjx: "jax" (chosen default; every device) or "warp" (MuJoCo Warp,
+    # for NVIDIA GPUs; needs the warp-lang package: pip install "mujoco-mjx[warp]"). Warp's contact
+    # buffer is shared by all envs of one program: ``warp_naconmax`` contacts in all (0: enough for
+    # WARP_DEFAULT_WORLDS envs; the studies size it with :func:`for_worlds`); ``warp_njmax``
+    # constraint rows per env.
+    physics_impl: str = "jax"
+    warp_naconmax: int = 0
+    warp_njmax: int = 32  # chosen: 4 contacts x 4 pyramid rows + the template's joint limits, doubled
     terrain: TerrainConfig = TerrainConfig()
     rewards: RewardConfig = RewardConfig()
     randomization: RandomizationConfig = RandomizationConfig()
@@ -284,6 +292,25 @@ class EnvConfig:
 
 
 LOW_LEVELS = ("parallel_pd", "serial_pd")
+PHYSICS_IMPLS = ("jax", "warp")
+# Warp backend: contact slots per env (chosen; the foot sphere on a heightfield makes at most 4),
+# and the envs of one program that warp_naconmax = 0 makes room for (chosen).
+WARP_CONTACTS_PER_ENV = 8
+WARP_DEFAULT_WORLDS = 65536
+
+
+def warp_naconmax(cfg: "EnvConfig") -> int:
+    """The Warp contact buffer's size for ``cfg`` (see EnvConfig.warp_naconmax)."""
+    return cfg.warp_naconmax or WARP_CONTACTS_PER_ENV * WARP_DEFAULT_WORLDS
+
+
+def for_worlds(cfg: "EnvConfig", worlds: int) -> "EnvConfig":
+    """``cfg`` for one program stepping ``worlds`` envs in all (runs x envs per run): on the Warp
+    backend with ``warp_naconmax`` 0 and more than WARP_DEFAULT_WORLDS envs, the shared contact
+    buffer sized to ``WARP_CONTACTS_PER_ENV`` per env; otherwise ``cfg`` unchanged."""
+    if cfg.physics_impl != "warp" or cfg.warp_naconmax > 0 or worlds <= WARP_DEFAULT_WORLDS:
+        return cfg
+    return dataclasses.replace(cfg, warp_naconmax=WARP_CONTACTS_PER_ENV * int(worlds))
 
 
 def validate(cfg: EnvConfig) -> EnvConfig:
@@ -349,6 +376,19 @@ def validate(cfg: EnvConfig) -> EnvConfig:
             raise ValueError(f"rewards.{name} must be positive, got {getattr(cfg.rewards, name)}")
     if cfg.low_level not in LOW_LEVELS:
         raise ValueError(f"low_level must be one of {LOW_LEVELS}, got {cfg.low_level!r}")
+    if cfg.physics_impl not in PHYSICS_IMPLS:
+        raise ValueError(f"physics_impl must be one of {PHYSICS_IMPLS}, got {cfg.physics_impl!r}")
+    for name in ("warp_naconmax", "warp_njmax"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+    if cfg.physics_impl == "warp":
+        import importlib.util
+
+        if importlib.util.find_spec("warp") is None:
+            raise ValueError('physics_impl="warp" needs the warp-lang package: pip install "mujoco-mjx[warp]"')
+        if cfg.warp_njmax < 1:
+            raise ValueError(f"warp_njmax must be >= 1 with physics_impl='warp', got {cfg.warp_njmax}")
     if len(cfg.serial_action_scale) != 3:
         raise ValueError(
             f"serial_action_scale must have 3 entries (roll, pitch, length), got {cfg.serial_action_scale}"

@@ -22,6 +22,7 @@ reset); the reward term ``tracking_mean_lin_vel`` scores it against the command.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -47,7 +48,14 @@ from omega.kin.geometry import DEFAULT_LEG
 from omega.kin.parallel import fk, solve_ik
 from omega.kin.serial import serial_ik
 from omega.physics import robot as rb
-from omega.physics.config import EVENT_TERMS, UNIT_METRIC_PREFIX, EnvConfig, RandomizationConfig, validate
+from omega.physics.config import (
+    EVENT_TERMS,
+    UNIT_METRIC_PREFIX,
+    EnvConfig,
+    RandomizationConfig,
+    validate,
+    warp_naconmax,
+)
 from omega.physics.mirror import hopper_mirror
 from omega.physics.template_model import NOMINAL_LENGTH_M, build_template_model
 from omega.physics.terrain import build_heightfield, height_at
@@ -185,6 +193,48 @@ EPISODE_MODEL_FIELDS = (
 )
 
 
+def put_physics(mj_model, cfg: EnvConfig):
+    """``(mjx.Model, mjx.Data)`` of ``mj_model`` on ``cfg.physics_impl``'s backend. Warp: its
+    console output off (warp.config.log_level, the solver's overflow prints), one contact buffer of
+    ``warp_naconmax(cfg)`` shared by all envs of a program."""
+    if cfg.physics_impl == "jax":
+        return mjx.put_model(mj_model), mjx.make_data(mj_model)
+    import warp
+
+    warp.config.log_level = warp.LOG_WARNING
+    model = mjx.put_model(mj_model, impl="warp")
+    model = model.replace(opt=model.opt.replace(_impl=model.opt._impl.replace(warn_overflow=0)))
+    data = mjx.make_data(mj_model, impl="warp", naconmax=warp_naconmax(cfg), njmax=cfg.warp_njmax)
+    return model, data
+
+
+def shared_physics_field(path) -> bool:
+    """Whether the pytree ``path`` (of a state holding mjx.Data) ends in a field that MJX's Warp
+    backend shares among all envs of a program (mujoco.mjx.warp.types.DATA_NON_VMAP: the contact
+    buffer, its sizes): such a field has no env or run axis; stacking or slicing leaves it alone."""
+    if len(path) < 2 or getattr(path[-2], "name", None) != "_impl":
+        return False
+    return getattr(path[-1], "name", None) in _warp_shared_fields()
+
+
+@functools.lru_cache(maxsize=1)
+def _warp_shared_fields() -> frozenset:
+    try:
+        from mujoco.mjx.warp import types as warp_types
+    except ImportError:  # no warp-lang: no Warp data either
+        return frozenset()
+    return frozenset(warp_types.DATA_NON_VMAP)
+
+
+def contact_overflow(data) -> jnp.ndarray:
+    """True where the Warp backend's shared contact buffer overflowed (contacts were dropped) in
+    the last step; always False on the JAX backend."""
+    impl = getattr(data, "_impl", None)
+    if not hasattr(impl, "nacon"):
+        return jnp.bool_(False)
+    return jnp.any(impl.nacon > impl.contact__dist.shape[0])
+
+
 def _uniform(key, rng, shape=()):
     lo, hi = rng
     return jax.random.uniform(key, shape, minval=lo, maxval=hi)
@@ -206,8 +256,7 @@ class HopperEnv:
         self.privileged_size = PRIVILEGED_SIZE + (VEL_MEAN_SIZE if cfg.critic_vel_mean else 0)
         self.hfield = None if cfg.terrain.is_flat else build_heightfield(cfg.terrain)
         self.mj_model, self.index = self._build_model()
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._data0 = mjx.make_data(self.mj_model)
+        self.mjx_model, self._data0 = put_physics(self.mj_model, cfg)
         self._nominal_motor = jnp.full(3, cfg.nominal_motor_rad)
         self._q_min, self._q_max = DEFAULT_LEG.q_min, DEFAULT_LEG.q_max
         self.serial_pd = cfg.low_level == "serial_pd"
@@ -775,7 +824,6 @@ class HopperEnv:
         done = nxt.done > 0
         keep = dict(
             obs=fresh.obs,
-            data=fresh.data,
             params=fresh.params,
             step_count=fresh.step_count,
             prev_target=fresh.prev_target,
@@ -783,6 +831,8 @@ class HopperEnv:
             history=fresh.history,
         )
         sel = {k: jax.tree.map(lambda a, b: jnp.where(done, a, b), v, getattr(nxt, k)) for k, v in keep.items()}
+        # Data.where: the Warp backend's contact buffers are shared by all envs, never merged
+        sel["data"] = nxt.data.where(done, fresh.data)
         info = dict(nxt.info)
         info.update(
             {

@@ -31,7 +31,7 @@ from omega.agents.runner import METRICS_FILE, PROGRESS_FILE, run_stages
 from omega.agents.train import make_trainer
 from omega.api import POLICIES_FILE, load_policy, policy_meta, read_policy_meta, save_policies
 from omega.evaluation import make_evaluator, make_policy
-from omega.physics.config import EnvConfig
+from omega.physics.config import EnvConfig, for_worlds
 from omega.physics.env import OBS_COMMAND, VEL_MEAN_SIZE, HopperEnv
 from omega.presets import Preset, preset_to_dict, program_schedule, stage_plan
 from omega.studies.acceptance import (
@@ -615,7 +615,8 @@ def _run_locked(
     t_start = time.perf_counter()
     mode = sweep_mode(sweep)
     tcfg0 = init_from_warmup(plans[0].train) if init_from and not eval_only else plans[0].train
-    env = HopperEnv(plans[0].env)
+    worlds = len(runs) * plans[0].train.num_envs  # envs of one program (Warp's shared contact buffer)
+    env = HopperEnv(for_worlds(plans[0].env, worlds))
     schedule = program_schedule(plans)  # the stages inside one compiled program where they allow it
     trainer = make_trainer(tcfg0, env, schedule=schedule)
     saved = None  # init_from: loaded and checked against this env before anything is compiled
@@ -642,7 +643,12 @@ def _run_locked(
     for plan in plans[1:]:
         if schedule is None:
             tcfg = init_from_warmup(plan.train) if init_from else plan.train
-            stages.append((plan.first_chunk, make_sweep_chunk(make_trainer(tcfg, HopperEnv(plan.env)), mode)[0]))
+            stages.append(
+                (
+                    plan.first_chunk,
+                    make_sweep_chunk(make_trainer(tcfg, HopperEnv(for_worlds(plan.env, worlds))), mode)[0],
+                )
+            )
         print_fn(
             f"[ablation] from chunk {plan.first_chunk + 1} on: {' '.join(plan.assignments)}"
             + (" (in the same program)" if schedule is not None else " (its own program)")

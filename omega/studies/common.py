@@ -13,7 +13,7 @@ import numpy as np
 
 from omega.agents.variants import VARIANTS, variant_array
 from omega.physics.config import EnvConfig, PushConfig, RandomizationConfig, override
-from omega.physics.env import HopperEnv
+from omega.physics.env import HopperEnv, shared_physics_field
 from omega.physics.terrain import TerrainConfig
 
 # The robots an evaluation can run on: "randomized", every episode a draw from the training ranges
@@ -82,11 +82,16 @@ def run_key(variant: str, seed: int, base_seed: int = 0) -> jax.Array:
 
 
 def stack_trees(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+    """``trees`` stacked along a new leading (run) axis; the fields that MJX's Warp backend shares
+    among all envs of a program (its contact buffer and sizes) are taken from the first tree."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, *xs: xs[0] if shared_physics_field(path) else jnp.stack(xs), *trees
+    )
 
 
 def run_slice(tree, i: int):
-    return jax.tree.map(lambda x: x[i], tree)
+    """Run ``i`` of a :func:`stack_trees` result."""
+    return jax.tree_util.tree_map_with_path(lambda path, x: x if shared_physics_field(path) else x[i], tree)
 
 
 def init_sweep(trainer, runs, base_seed: int = 0):

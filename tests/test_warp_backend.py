@@ -1,0 +1,93 @@
+"""MJX's Warp backend (``EnvConfig.physics_impl="warp"``) against its JAX backend, on the CPU.
+
+The same states (randomized per-env models: masses, CoM, inertia, armature, damping, friction,
+contact softness) take the same control step on both backends; in flight the two agree to
+float32 rounding, in contact to the solvers' tolerance for the typical env. Also: the auto-reset
+keeps Warp's shared contact buffer unbatched, and stacking runs leaves it alone.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega.physics.config import (
+    WARP_CONTACTS_PER_ENV,
+    WARP_DEFAULT_WORLDS,
+    EnvConfig,
+    for_worlds,
+    validate,
+    warp_naconmax,
+)
+from omega.physics.env import HopperEnv, contact_overflow
+from omega.studies.common import run_slice, stack_trees
+
+N = 16
+
+
+@pytest.fixture(scope="module")
+def envs():
+    cfg = EnvConfig()  # the default randomization: every env its own model
+    return HopperEnv(cfg), HopperEnv(
+        dataclasses.replace(cfg, physics_impl="warp", warp_naconmax=WARP_CONTACTS_PER_ENV * N)
+    )
+
+
+def _on_warp(env_w, state):
+    """``state`` (JAX backend) with its physics state moved into Warp data."""
+    d = state.data
+    data = jax.vmap(lambda q, v, w: env_w._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
+        d.qpos, d.qvel, d.qacc_warmstart
+    )
+    return state.replace(data=data)
+
+
+def _step(env):
+    return jax.jit(jax.vmap(env.step_no_reset))
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="physics_impl"):
+        validate(EnvConfig(physics_impl="cuda"))
+    with pytest.raises(ValueError, match="warp_naconmax"):
+        validate(EnvConfig(physics_impl="warp", warp_naconmax=-1))
+    cfg = EnvConfig(physics_impl="warp")
+    assert warp_naconmax(cfg) == WARP_CONTACTS_PER_ENV * WARP_DEFAULT_WORLDS
+    assert for_worlds(cfg, 1000) == cfg
+    assert for_worlds(cfg, 2 * WARP_DEFAULT_WORLDS).warp_naconmax == 2 * WARP_CONTACTS_PER_ENV * WARP_DEFAULT_WORLDS
+    assert for_worlds(EnvConfig(), 10**6) == EnvConfig()  # JAX: nothing to size
+
+
+def test_flight_step_matches_jax(envs):
+    env_j, env_w = envs
+    state = jax.jit(jax.vmap(env_j.reset))(jax.random.split(jax.random.PRNGKey(0), N))
+    a = jax.random.uniform(jax.random.PRNGKey(1), (N, 3), minval=-1.0, maxval=1.0)
+    sj = _step(env_j)(state, a)
+    sw = _step(env_w)(_on_warp(env_w, state), a)
+    # the first 20 ms after reset: the foot 5 cm up, no contact; PD torques through the torque map
+    np.testing.assert_allclose(np.asarray(sw.data.qpos), np.asarray(sj.data.qpos), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(sw.data.qvel), np.asarray(sj.data.qvel), atol=1e-3, rtol=1e-4)
+    assert not bool(jnp.any(jax.vmap(contact_overflow)(sw.data)))
+
+
+def test_contact_step_matches_jax_and_reset_keeps_buffer(envs):
+    env_j, env_w = envs
+    state = jax.jit(jax.vmap(env_j.reset))(jax.random.split(jax.random.PRNGKey(2), N))
+    acts = jax.random.uniform(jax.random.PRNGKey(3), (25, N, 3), minval=-1.0, maxval=1.0)
+    run = jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0])
+    state = run(state, acts[:-1])  # hopping, landings and resets included
+    sj = _step(env_j)(state, acts[-1])
+    sw = _step(env_w)(_on_warp(env_w, state), acts[-1])
+    dv = np.max(np.abs(np.asarray(sw.data.qvel) - np.asarray(sj.data.qvel)), axis=-1)
+    assert np.median(dv) < 1e-4, dv  # measured ~2e-6; single envs differ where the 4-iteration solvers do
+    # the auto-reset (Data.where) on Warp: the contact buffer stays one, shared by all envs
+    stepped = jax.jit(jax.vmap(env_w.step))(_on_warp(env_w, state), acts[-1])
+    assert stepped.data._impl.contact__dist.shape == (WARP_CONTACTS_PER_ENV * N,)
+    assert np.all(np.isfinite(np.asarray(stepped.data.qpos)))
+    # two runs stacked and sliced: per-env fields gain and lose the run axis, the buffer neither
+    both = stack_trees([stepped, stepped])
+    assert both.data.qpos.shape == (2,) + stepped.data.qpos.shape
+    assert both.data._impl.contact__dist.shape == stepped.data._impl.contact__dist.shape
+    assert run_slice(both, 1).data.qpos.shape == stepped.data.qpos.shape
