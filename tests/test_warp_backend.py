@@ -29,23 +29,25 @@ N = 16
 
 @pytest.fixture(scope="module")
 def envs():
+    """The two backends' jitted functions, compiled once for the module."""
     cfg = EnvConfig()  # the default randomization: every env its own model
-    return HopperEnv(cfg), HopperEnv(
-        dataclasses.replace(cfg, physics_impl="warp", warp_naconmax=WARP_CONTACTS_PER_ENV * N)
+    env_j = HopperEnv(cfg)
+    env_w = HopperEnv(dataclasses.replace(cfg, physics_impl="warp", warp_naconmax=WARP_CONTACTS_PER_ENV * N))
+
+    def on_warp(state):  # the JAX state with its physics state moved into Warp data
+        d = state.data
+        data = jax.vmap(lambda q, v, w: env_w._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
+            d.qpos, d.qvel, d.qacc_warmstart
+        )
+        return state.replace(data=data)
+
+    return dict(
+        reset=jax.jit(jax.vmap(env_j.reset)),
+        step_j=jax.jit(jax.vmap(env_j.step_no_reset)),
+        step_w=jax.jit(lambda s, a: jax.vmap(env_w.step_no_reset)(on_warp(s), a)),
+        auto_w=jax.jit(lambda s, a: jax.vmap(env_w.step)(on_warp(s), a)),
+        run_j=jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0]),
     )
-
-
-def _on_warp(env_w, state):
-    """``state`` (JAX backend) with its physics state moved into Warp data."""
-    d = state.data
-    data = jax.vmap(lambda q, v, w: env_w._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
-        d.qpos, d.qvel, d.qacc_warmstart
-    )
-    return state.replace(data=data)
-
-
-def _step(env):
-    return jax.jit(jax.vmap(env.step_no_reset))
 
 
 def test_config_checks():
@@ -61,11 +63,10 @@ def test_config_checks():
 
 
 def test_flight_step_matches_jax(envs):
-    env_j, env_w = envs
-    state = jax.jit(jax.vmap(env_j.reset))(jax.random.split(jax.random.PRNGKey(0), N))
+    state = envs["reset"](jax.random.split(jax.random.PRNGKey(0), N))
     a = jax.random.uniform(jax.random.PRNGKey(1), (N, 3), minval=-1.0, maxval=1.0)
-    sj = _step(env_j)(state, a)
-    sw = _step(env_w)(_on_warp(env_w, state), a)
+    sj = envs["step_j"](state, a)
+    sw = envs["step_w"](state, a)
     # the first 20 ms after reset: the foot 5 cm up, no contact; PD torques through the torque map
     np.testing.assert_allclose(np.asarray(sw.data.qpos), np.asarray(sj.data.qpos), atol=1e-5)
     np.testing.assert_allclose(np.asarray(sw.data.qvel), np.asarray(sj.data.qvel), atol=1e-3, rtol=1e-4)
@@ -73,17 +74,15 @@ def test_flight_step_matches_jax(envs):
 
 
 def test_contact_step_matches_jax_and_reset_keeps_buffer(envs):
-    env_j, env_w = envs
-    state = jax.jit(jax.vmap(env_j.reset))(jax.random.split(jax.random.PRNGKey(2), N))
+    state = envs["reset"](jax.random.split(jax.random.PRNGKey(2), N))
     acts = jax.random.uniform(jax.random.PRNGKey(3), (25, N, 3), minval=-1.0, maxval=1.0)
-    run = jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0])
-    state = run(state, acts[:-1])  # hopping, landings and resets included
-    sj = _step(env_j)(state, acts[-1])
-    sw = _step(env_w)(_on_warp(env_w, state), acts[-1])
+    state = envs["run_j"](state, acts[:-1])  # hopping, landings and resets included
+    sj = envs["step_j"](state, acts[-1])
+    sw = envs["step_w"](state, acts[-1])
     dv = np.max(np.abs(np.asarray(sw.data.qvel) - np.asarray(sj.data.qvel)), axis=-1)
     assert np.median(dv) < 1e-4, dv  # measured ~2e-6; single envs differ where the 4-iteration solvers do
     # the auto-reset (Data.where) on Warp: the contact buffer stays one, shared by all envs
-    stepped = jax.jit(jax.vmap(env_w.step))(_on_warp(env_w, state), acts[-1])
+    stepped = envs["auto_w"](state, acts[-1])
     assert stepped.data._impl.contact__dist.shape == (WARP_CONTACTS_PER_ENV * N,)
     assert np.all(np.isfinite(np.asarray(stepped.data.qpos)))
     # two runs stacked and sliced: per-env fields gain and lose the run axis, the buffer neither
