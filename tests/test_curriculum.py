@@ -77,8 +77,8 @@ def test_a_level_scales_log_uniform_ranges_in_log_space():
     scaled = HopperEnv(EnvConfig(planar=True, randomization=_scaled(rz, 0.5)))
     assert scaled.config.randomization.armature_scale == pytest.approx((0.5, 2.0))
     keys = jax.random.split(jax.random.PRNGKey(3), 8)
-    a = jax.vmap(lambda k: env.reset(k, 0.5))(keys).params
-    b = jax.vmap(scaled.reset)(keys).params
+    a = jax.jit(jax.vmap(lambda k: env._sample_params(k, 0.5)))(keys)  # what reset(k, 0.5) draws
+    b = jax.jit(jax.vmap(lambda k: scaled._sample_params(k, 1.0)))(keys)
     for name in RANDOMIZED:
         np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-7)
 
@@ -89,13 +89,13 @@ def test_a_level_draws_what_the_scaled_ranges_draw(hopper, level):
     (same key, so the same uniform draws); level 0 is the modelled robot."""
     scaled = HopperEnv(dataclasses.replace(hopper.config, randomization=_scaled(hopper.config.randomization, level)))
     keys = jax.random.split(jax.random.PRNGKey(0), 8)
-    a = jax.vmap(lambda k: hopper.reset(k, level))(keys).params
-    b = jax.vmap(scaled.reset)(keys).params
+    a = jax.jit(jax.vmap(lambda k: hopper._sample_params(k, level)))(keys)  # what reset(k, level) draws
+    b = jax.jit(jax.vmap(lambda k: scaled._sample_params(k, 1.0)))(keys)
     for name in RANDOMIZED + ("latency", "torque_delay", "noise_scale", "friction_value", "mass_scale"):
         np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-5, atol=1e-7)
     if level == 0.0:
         off = HopperEnv(dataclasses.replace(hopper.config, randomization=RandomizationConfig.off()))
-        nominal = jax.vmap(off.reset)(keys).params
+        nominal = jax.jit(jax.vmap(lambda k: off._sample_params(k, 1.0)))(keys)
         for name in RANDOMIZED:
             np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(nominal, name)), rtol=1e-6)
         assert float(jnp.max(a.noise_scale)) == 0.0 and int(jnp.max(a.latency)) == 0

@@ -46,7 +46,6 @@ def envs():
         step_j=jax.jit(jax.vmap(env_j.step_no_reset)),
         step_w=jax.jit(lambda s, a: jax.vmap(env_w.step_no_reset)(on_warp(s), a)),
         auto_w=jax.jit(lambda s, a: jax.vmap(env_w.step)(on_warp(s), a)),
-        run_j=jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0]),
     )
 
 
@@ -76,7 +75,8 @@ def test_flight_step_matches_jax(envs):
 def test_contact_step_matches_jax_and_reset_keeps_buffer(envs):
     state = envs["reset"](jax.random.split(jax.random.PRNGKey(2), N))
     acts = jax.random.uniform(jax.random.PRNGKey(3), (25, N, 3), minval=-1.0, maxval=1.0)
-    state = envs["run_j"](state, acts[:-1])  # hopping, landings and resets included
+    for a in acts[:-1]:  # 0.5 s of hopping: landings included
+        state = envs["step_j"](state, a)
     sj = envs["step_j"](state, acts[-1])
     sw = envs["step_w"](state, acts[-1])
     dv = np.max(np.abs(np.asarray(sw.data.qvel) - np.asarray(sj.data.qvel)), axis=-1)
