@@ -352,10 +352,7 @@ def backend_agreement(n: int = 256, warmup: int = 25, horizon: int = 25, impl: s
     state = jax.jit(lambda s, a: jax.lax.scan(lambda c, x: (jax.vmap(env_j.step)(c, x), None), s, a)[0])(
         state, acts[:warmup]
     )
-    d = state.data
-    data_o = jax.vmap(lambda q, v, w: env_o._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
-        d.qpos, d.qvel, d.qacc_warmstart
-    )
+    data_o = jax.vmap(env_o.adopt_data)(state.data)
     qj, vj, _ = jax.jit(lambda s, a: run(env_j, s, a))(state, acts[warmup:])
     qo, vo, ov = jax.jit(lambda s, a: run(env_o, s, a))(state.replace(data=data_o), acts[warmup:])
     rows = []

@@ -15,19 +15,9 @@ from omega.agents.toy_env import ToyHopEnv, ToyState
 from omega.agents.train import make_trainer
 from omega.agents.variants import VARIANTS
 from omega.physics.config import EnvConfig, RandomizationConfig
-from omega.physics.env import HopperEnv
+from omega.physics.env import EPISODE_MODEL_FIELDS, HopperEnv
 
-RANDOMIZED = (
-    "body_mass",
-    "body_ipos",
-    "body_inertia",
-    "dof_armature",
-    "dof_damping",
-    "geom_friction",
-    "geom_solref",
-    "kp",
-    "kd",
-)
+RANDOMIZED = EPISODE_MODEL_FIELDS + ("kp", "kd")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,11 +35,7 @@ def envs():
     env_w = HopperEnv(dataclasses.replace(cfg, physics_impl="warp", warp_naconmax=WARP_CONTACTS_PER_ENV * N))
 
     def on_warp(state):  # the JAX state with its physics state moved into Warp data
-        d = state.data
-        data = jax.vmap(lambda q, v, w: env_w._data0.replace(qpos=q, qvel=v, qacc_warmstart=w))(
-            d.qpos, d.qvel, d.qacc_warmstart
-        )
-        return state.replace(data=data)
+        return state.replace(data=jax.vmap(env_w.adopt_data)(state.data))
 
     return dict(
         reset=jax.jit(jax.vmap(env_j.reset)),

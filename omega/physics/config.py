@@ -378,17 +378,15 @@ def validate(cfg: EnvConfig) -> EnvConfig:
         raise ValueError(f"low_level must be one of {LOW_LEVELS}, got {cfg.low_level!r}")
     if cfg.physics_impl not in PHYSICS_IMPLS:
         raise ValueError(f"physics_impl must be one of {PHYSICS_IMPLS}, got {cfg.physics_impl!r}")
-    for name in ("warp_naconmax", "warp_njmax"):
+    for name, least in (("warp_naconmax", 0), ("warp_njmax", 1)):
         v = getattr(cfg, name)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
     if cfg.physics_impl == "warp":
         import importlib.util
 
         if importlib.util.find_spec("warp") is None:
             raise ValueError('physics_impl="warp" needs the warp-lang package: pip install "mujoco-mjx[warp]"')
-        if cfg.warp_njmax < 1:
-            raise ValueError(f"warp_njmax must be >= 1 with physics_impl='warp', got {cfg.warp_njmax}")
     if len(cfg.serial_action_scale) != 3:
         raise ValueError(
             f"serial_action_scale must have 3 entries (roll, pitch, length), got {cfg.serial_action_scale}"

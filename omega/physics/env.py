@@ -637,6 +637,11 @@ class HopperEnv:
         tau_p = rb.clip_motor_torque(tau_p, pst.qd, params.motor_strength)
         return parallel_to_serial_torque(tau_p, pst), tau_p
 
+    def adopt_data(self, data):
+        """This env's mjx.Data (its physics backend) at the physics state of ``data``, one env's
+        Data of any backend: positions, velocities and the solver's warm start."""
+        return self._data0.replace(qpos=data.qpos, qvel=data.qvel, qacc_warmstart=data.qacc_warmstart)
+
     def episode_model(self, params: EpisodeParams):
         """The mjx model with this episode's randomized masses, CoM, base inertia, armature and
         damping of the driven DoFs, friction and contact softness (:data:`EPISODE_MODEL_FIELDS`)."""

@@ -616,7 +616,11 @@ def _run_locked(
     mode = sweep_mode(sweep)
     tcfg0 = init_from_warmup(plans[0].train) if init_from and not eval_only else plans[0].train
     worlds = len(runs) * plans[0].train.num_envs  # envs of one program (Warp's shared contact buffer)
-    env = HopperEnv(for_worlds(plans[0].env, worlds))
+
+    def env_of(plan) -> HopperEnv:
+        return HopperEnv(for_worlds(plan.env, worlds))
+
+    env = env_of(plans[0])
     schedule = program_schedule(plans)  # the stages inside one compiled program where they allow it
     trainer = make_trainer(tcfg0, env, schedule=schedule)
     saved = None  # init_from: loaded and checked against this env before anything is compiled
@@ -643,12 +647,7 @@ def _run_locked(
     for plan in plans[1:]:
         if schedule is None:
             tcfg = init_from_warmup(plan.train) if init_from else plan.train
-            stages.append(
-                (
-                    plan.first_chunk,
-                    make_sweep_chunk(make_trainer(tcfg, HopperEnv(for_worlds(plan.env, worlds))), mode)[0],
-                )
-            )
+            stages.append((plan.first_chunk, make_sweep_chunk(make_trainer(tcfg, env_of(plan)), mode)[0]))
         print_fn(
             f"[ablation] from chunk {plan.first_chunk + 1} on: {' '.join(plan.assignments)}"
             + (" (in the same program)" if schedule is not None else " (its own program)")
